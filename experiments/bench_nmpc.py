@@ -19,6 +19,7 @@ import json
 import os
 import platform
 import re
+import sys
 import time
 
 import numpy as np
@@ -205,6 +206,16 @@ def evaluate(config, inst, u):
         return [np.asarray(a) for a in jax.jit(jax.vmap(one))(*args)]
 
 
+# Costs below this (e.g. an intent that is already admissible at lambda = 0, J_ipopt ~ 0) would make
+# the relative gap meaningless; 1e-3 is a 1.1 mm/s intent deviation on one step in the R-norm.
+GAP_FLOOR = 1e-3
+
+
+def cost_gap(j_ours, j_ipopt, floor=GAP_FLOOR):
+    """(J_ours - J_ipopt) / max(J_ipopt, floor), elementwise."""
+    return (np.asarray(j_ours) - np.asarray(j_ipopt)) / np.maximum(np.asarray(j_ipopt), floor)
+
+
 def projected_intent(config, inst):
     """(n, H, 2) the intent projected onto the control set in the R-norm, repeated (initial guess)."""
     c = config
@@ -214,11 +225,16 @@ def projected_intent(config, inst):
     return np.repeat(np.asarray(u)[:, None, :], c.horizon, axis=1)
 
 
-def ours_solver(config, dtype=jnp.float32):
+def ours_solver(config, dtype=jnp.float32, chunk=None):
+    """jit(vmap(solve)) over instances with per-instance weights; ``chunk``: lax.map over vmapped
+    chunks of that many instances (cache-friendlier on CPU)."""
+
     def one(x0, url, xref, path, w):
         return nmpc.solve(config, x0, url, xref, path, None, w)
 
-    return jax.jit(jax.vmap(one))
+    if not chunk:
+        return jax.jit(jax.vmap(one))
+    return jax.jit(lambda *a: jax.lax.map(lambda t: one(*t), a, batch_size=int(chunk)))
 
 
 def run_ours(config, inst, dtype=jnp.float32):
@@ -239,20 +255,23 @@ def time_call(f, args, repeats: int) -> float:
     return float(np.median(ts))
 
 
-def time_batches(config, batches, m, dtype=jnp.float32):
+def time_batches(config, batches, m, dtype=jnp.float32, chunk=None):
     """ms per receding-horizon step (one batched solve) for each batch size."""
     rows = []
     for b in batches:
+        use_chunk = chunk if chunk and b > chunk else None
         inst = make_instances(1234, min(b, 256), config, m)
         idx = np.arange(b) % inst["x0"].shape[0]
         sel = {k: v[idx] for k, v in inst.items()}
         args = [jnp.asarray(sel[k], dtype) for k in ("x0", "u_rl", "x_ref", "path")]
         w = weights_for(config, sel["lam"], dtype)
-        f = ours_solver(config, dtype)
-        repeats = 50 if b <= 64 else (10 if b <= 1024 else 5)
+        f = ours_solver(config, dtype, use_chunk)
+        repeats = 30 if b <= 64 else (5 if b <= 1024 else 3)
         sec = time_call(lambda *a: f(*a, w), args, repeats)
-        rows.append({"batch": int(b), "ms_per_step": 1e3 * sec, "us_per_solve": 1e6 * sec / b})
-        print(f"  batch {b:5d}: {1e3 * sec:9.3f} ms per step, {1e6 * sec / b:8.2f} us per solve", flush=True)
+        rows.append({"batch": int(b), "ms_per_step": 1e3 * sec, "us_per_solve": 1e6 * sec / b,
+                     "chunk": int(use_chunk) if use_chunk else None})
+        print(f"  batch {b:5d}: {1e3 * sec:9.3f} ms per step, {1e6 * sec / b:8.2f} us per solve"
+              + (f" (chunks of {use_chunk})" if use_chunk else ""), flush=True)
     return rows
 
 
@@ -287,6 +306,8 @@ def main(argv=None):
     ap.add_argument("--outer", type=int, default=None, help="override NMPCConfig.outer_iterations")
     ap.add_argument("--inner", type=int, default=None, help="override NMPCConfig.inner_iterations")
     ap.add_argument("--unroll", type=int, default=None, help="override NMPCConfig.scan_unroll")
+    ap.add_argument("--chunk", type=int, default=0,
+                    help="time batches larger than this as lax.map over vmapped chunks (CPU cache); 0 = one vmap")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=str, default="benchmarks/")
     args = ap.parse_args(argv)
@@ -307,6 +328,8 @@ def main(argv=None):
     j_ours, box_o, curv_o, dc_o = evaluate(config, inst, sol.u)
     result = {
         "device": dev,
+        "command": "python experiments/bench_nmpc.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "load_average_at_start": list(os.getloadavg()),
         "jax": jax.__version__,
         "dtype": "float32",
         "horizon": config.horizon,
@@ -314,9 +337,6 @@ def main(argv=None):
         "path_points": int(args.points),
         "iterations": {"outer": config.outer_iterations, "inner": config.inner_iterations},
         "config": {k: v for k, v in vars(config).items()},
-        "ours_max_box_violation": float(box_o.max()),
-        "ours_max_curvature_violation_rad_s": float(curv_o.max()),
-        "ours_max_dc_violation_mm": float(dc_o.max()),
         "max_violation": {
             "box": float(box_o.max()),
             "curvature_rad_s": float(curv_o.max()),
@@ -337,36 +357,61 @@ def main(argv=None):
         u_ip = np.asarray(u_ip)
         ok = np.array([s in ("Solve_Succeeded", "Solved_To_Acceptable_Level") for s in status])
         j_ip, box_i, curv_i, dc_i = evaluate(config, inst, u_ip)
-        gap = (j_ours - j_ip) / np.maximum(j_ip, 1e-12)
+        gap = cost_gap(j_ours, j_ip)
         g = gap[ok]
         print(f"IPOPT solved {ok.sum()}/{len(ok)}; median {1e3 * np.median(secs):.2f} ms per solve")
         print(f"cost gap (ours - ipopt)/ipopt: median {np.median(g):.2e}, p95 {np.percentile(g, 95):.2e}, max {g.max():.2e}")
         per_kind = {}
         for k, name in enumerate(("ordinary", "curvature", "leaving_tube")):
             sel = ok & (inst["kind"] == k)
-            per_kind[name] = {"n": int(sel.sum()), "median_cost_gap": float(np.median(gap[sel])), "p95_cost_gap": float(np.percentile(gap[sel], 95))}
-        active_dc = float(np.mean(np.asarray(sol.multipliers).max(axis=1) > 0))
+            per_kind[name] = {"n": int(sel.sum()), "median_cost_gap": float(np.median(gap[sel])),
+                              "p95_cost_gap": float(np.percentile(gap[sel], 95))}
+        per_lam = {}
+        for lam in np.unique(inst["lam"]):
+            sel = ok & (inst["lam"] == lam)
+            per_lam[f"{lam:g}"] = {"n": int(sel.sum()), "median_cost_gap": float(np.median(gap[sel])),
+                                   "p95_cost_gap": float(np.percentile(gap[sel], 95)),
+                                   "dc_violated": int(np.sum(dc_o[sel] > 1e-3 * config.d_max_mm))}
+        tol = 1e-3 * config.d_max_mm
+        active_dc = float(np.mean(np.asarray(sol.multipliers).max(axis=1)[ok] > 0))
         result.update(
             {
                 "ipopt_solved": int(ok.sum()),
                 "ipopt_status_counts": {s: status.count(s) for s in sorted(set(status))},
                 "median_cost_gap": float(np.median(g)),
                 "p95_cost_gap": float(np.percentile(g, 95)),
+                "p90_cost_gap": float(np.percentile(g, 90)),
                 "max_cost_gap": float(g.max()),
                 "min_cost_gap": float(g.min()),
+                "fraction_gap_within_1pct": float(np.mean(g <= 1e-2)),
+                "fraction_gap_within_5pct": float(np.mean(g <= 5e-2)),
+                "gap_floor": GAP_FLOOR,
                 "cost_gap_by_kind": per_kind,
+                "cost_gap_by_lambda": per_lam,
+                # Over the instances IPOPT solves (feasible ones); "all" includes IPOPT-infeasible ones.
+                "max_violation": {
+                    "box": float(box_o[ok].max()),
+                    "curvature_rad_s": float(curv_o[ok].max()),
+                    "d_c_mm": float(dc_o[ok].max()),
+                    "d_c_limit_mm": tol,
+                    "d_c_violated_instances": int(np.sum(dc_o[ok] > tol)),
+                },
+                "max_violation_all_instances": {
+                    "box": float(box_o.max()), "curvature_rad_s": float(curv_o.max()), "d_c_mm": float(dc_o.max())},
                 "fraction_dc_active": active_dc,
                 "fraction_curvature_active": float(np.mean(
-                    np.abs(np.abs(u_ip[:, :, 1]) - config.kappa_max_rad_mm * (np.abs(u_ip[:, :, 0]) + config.eps_mm_s)).min(1) < 1e-4)),
+                    np.abs(np.abs(u_ip[:, :, 1]) - config.kappa_max_rad_mm * (np.abs(u_ip[:, :, 0]) + config.eps_mm_s)).min(1)[ok] < 1e-4)),
                 "ipopt_ms_per_solve": 1e3 * float(np.median(secs)),
                 "ipopt_ms_p95": 1e3 * float(np.percentile(secs, 95)),
-                "ipopt_max_violation": {"box": float(box_i.max()), "curvature_rad_s": float(curv_i.max()), "d_c_mm": float(dc_i.max())},
+                "ipopt_max_violation": {"box": float(box_i[ok].max()), "curvature_rad_s": float(curv_i[ok].max()),
+                                        "d_c_mm": float(dc_i[ok].max())},
             }
         )
     print("timing ours:")
     batches = [int(b) for b in args.batches.split(",") if b]
-    rows = time_batches(config, batches, args.points)
+    rows = time_batches(config, batches, args.points, chunk=args.chunk or None)
     result["batches"] = rows
+    result["load_average_at_end"] = list(os.getloadavg())
     single = [r for r in rows if r["batch"] == 1]
     if single:
         result["ours_single_ms"] = single[0]["ms_per_step"]
@@ -399,12 +444,22 @@ def markdown(r) -> str:
             f"| p95 cost gap | {r['p95_cost_gap']:.2e} | 0 | <= 5e-2 |",
             f"| max box violation | {mv['box']:.1e} | {iv['box']:.1e} | <= 1e-6 |",
             f"| max curvature violation (rad/s) | {mv['curvature_rad_s']:.1e} | {iv['curvature_rad_s']:.1e} | <= 1e-6 |",
-            f"| max d_C violation (mm) | {mv['d_c_mm']:.1e} | {iv['d_c_mm']:.1e} | <= {mv['d_c_limit_mm']:.0e} |",
+            f"| max d_C violation (mm) | {mv['d_c_mm']:.1e} ({mv['d_c_violated_instances']} instances > limit) | "
+            f"{iv['d_c_mm']:.1e} | <= {mv['d_c_limit_mm']:.0e} |",
             f"| ms per solve (single) | {r.get('ours_single_ms', float('nan')):.3f} | {r['ipopt_ms_per_solve']:.2f} (median) | < 0.5, >= 10x faster |",
             "",
-            f"IPOPT solved {r['ipopt_solved']} / {r['instances']} ({r['ipopt_status_counts']}); gaps over those. "
-            f"Instances with d_C active at our solution: {100 * r['fraction_dc_active']:.0f}%; "
-            f"with curvature active at IPOPT's: {100 * r['fraction_curvature_active']:.0f}%.",
+            f"IPOPT solved {r['ipopt_solved']} / {r['instances']} ({r['ipopt_status_counts']}); gaps and violations are over "
+            f"those (relative gap with J_ipopt floored at {r['gap_floor']:g}). Gap within 1%: "
+            f"{100 * r['fraction_gap_within_1pct']:.0f}% of instances, within 5%: {100 * r['fraction_gap_within_5pct']:.0f}%. "
+            f"d_C active at our solution: {100 * r['fraction_dc_active']:.0f}%; curvature active at IPOPT's: "
+            f"{100 * r['fraction_curvature_active']:.0f}%.",
+            "",
+            "| lambda_MPC | n | median gap | p95 gap | d_C violated |",
+            "|---|---|---|---|---|",
+        ]
+        for lam, row in r["cost_gap_by_lambda"].items():
+            lines.append(f"| {lam} | {row['n']} | {row['median_cost_gap']:.2e} | {row['p95_cost_gap']:.2e} | {row['dc_violated']} |")
+        lines += [
             "",
         ]
     else:
@@ -414,9 +469,13 @@ def markdown(r) -> str:
             f"d_C {mv['d_c_mm']:.1e} mm (limit {mv['d_c_limit_mm']:.0e}). IPOPT comparison not run here.",
             "",
         ]
-    lines += ["| batch | ms per receding-horizon step | us per solve |", "|---|---|---|"]
+    if "load_average_at_start" in r:
+        lines += [f"1-minute load average at start / end: {r['load_average_at_start'][0]:.1f} / "
+                  f"{r['load_average_at_end'][0]:.1f} (a shared machine inflates the times).", ""]
+    lines += ["| batch | ms per receding-horizon step | us per solve | how |", "|---|---|---|---|"]
     for row in r["batches"]:
-        lines.append(f"| {row['batch']} | {row['ms_per_step']:.3f} | {row['us_per_solve']:.2f} |")
+        how = f"lax.map over vmapped chunks of {row['chunk']}" if row.get("chunk") else "one vmap"
+        lines.append(f"| {row['batch']} | {row['ms_per_step']:.3f} | {row['us_per_solve']:.2f} | {how} |")
     return "\n".join(lines) + "\n"
 
 

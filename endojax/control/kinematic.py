@@ -218,14 +218,31 @@ def polyline_segments(path_xy: jax.Array) -> Segments:
     return Segments(a[:, 0], a[:, 1], e[:, 0], e[:, 1], 1.0 / jnp.maximum(len2, _TINY_MM2))
 
 
-def sq_distance_to_segments(px: jax.Array, py: jax.Array, seg: Segments) -> jax.Array:
-    """d_C^2 in mm^2 for points given as coordinate arrays px, py (N,) -> (N,)."""
+def nearest_segment(px: jax.Array, py: jax.Array, seg: Segments) -> jax.Array:
+    """(N,) int index of the segment nearest to each point (px, py) (N,) (first one on ties)."""
     apx = px[:, None] - seg.ax
     apy = py[:, None] - seg.ay
     t = jnp.clip((apx * seg.ex + apy * seg.ey) * seg.inv_len2, 0.0, 1.0)
     dx = apx - t * seg.ex
     dy = apy - t * seg.ey
-    return jnp.min(dx * dx + dy * dy, axis=1)
+    return jnp.argmin(dx * dx + dy * dy, axis=1)
+
+
+def sq_distance_to_segments(px: jax.Array, py: jax.Array, seg: Segments) -> jax.Array:
+    """d_C^2 in mm^2 for points given as coordinate arrays px, py (N,) -> (N,).
+
+    The nearest segment is found without gradient (an argmin over all segments) and the distance
+    is then taken to that segment alone: the same value and the same derivatives as the min over
+    segments (envelope theorem), but the backward pass touches (N,) arrays instead of (N, M - 1).
+    """
+    j = jax.lax.stop_gradient(nearest_segment(px, py, seg))
+    ax, ay, ex, ey, inv = (jnp.take(a, j) for a in seg)
+    apx = px - ax
+    apy = py - ay
+    t = jnp.clip((apx * ex + apy * ey) * inv, 0.0, 1.0)
+    dx = apx - t * ex
+    dy = apy - t * ey
+    return dx * dx + dy * dy
 
 
 def sq_distance_to_polyline(p_xy: jax.Array, path_xy: jax.Array) -> jax.Array:

@@ -40,6 +40,7 @@ Solver (fixed work, so it jits, vmaps and differentiates):
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
@@ -94,6 +95,7 @@ class NMPCConfig:
     step_growth: float = 1.25  # step factor growth after an accepted step
     starts: tuple = ("reference",)  # extra starts besides the intent / warm start
     homotopy_rounds: int = 2
+    homotopy_iterations: int = 120  # FISTA iterations in each opened round (0: inner_iterations)
     scan_unroll: int = 1
 
     def __post_init__(self):
@@ -131,6 +133,8 @@ class NMPCConfig:
                 bad(f, getattr(self, f), "need a value > 0")
         if not 0 <= int(self.homotopy_rounds) < int(self.outer_iterations):
             bad("homotopy_rounds", self.homotopy_rounds, "need 0 <= homotopy_rounds < outer_iterations")
+        if int(self.homotopy_iterations) < 0:
+            bad("homotopy_iterations", self.homotopy_iterations, "need an integer >= 0")
         for f in ("outer_iterations", "inner_iterations", "scan_unroll"):
             if int(getattr(self, f)) < 1:
                 bad(f, getattr(self, f), "need an integer >= 1")
@@ -406,7 +410,7 @@ def _run(config, mats, d: _Data, u, mu, lo, hi):
     al_value_and_grad = jax.value_and_grad(al_value)
     eps_schedule = jnp.asarray([_homotopy_eps(config, r) for r in range(config.outer_iterations)], dtype)
 
-    def round_(carry, eps):
+    def round_(carry, eps, n_inner):
         u, mu, rho, alpha = carry
         w_al = _al_position_weights(config, mats, d, u, mu, rho)
 
@@ -430,7 +434,7 @@ def _run(config, mats, d: _Data, u, mu, lo, hi):
             return (u_new, y_new, jnp.where(restart, jnp.ones_like(t), t_next), alpha), None
 
         (u, _, _, alpha), _ = jax.lax.scan(
-            body, (u, u, jnp.ones((), dtype), alpha), None, length=config.inner_iterations, unroll=config.scan_unroll
+            body, (u, u, jnp.ones((), dtype), alpha), None, length=n_inner, unroll=config.scan_unroll
         )
         metric = _metric(config, mats, d, jnp.abs(u[:, 0]), w_al)
         g = _dist_residual(config, d, _predict(mats, d, u))
@@ -441,7 +445,15 @@ def _run(config, mats, d: _Data, u, mu, lo, hi):
 
     rho = jnp.full(mu.shape, config.rho_init, dtype)  # one penalty per constraint
     alpha = jnp.asarray(config.step_scale, dtype)
-    (u, mu, _, _), (mus, rhos, metrics) = jax.lax.scan(round_, (u, mu, rho, alpha), eps_schedule)
+    carry = (u, mu, rho, alpha)
+    n_h = config.homotopy_rounds
+    if n_h > 0:  # the opened rounds, where the sign pattern of v is settled, get their own length
+        n_inner = config.homotopy_iterations or config.inner_iterations
+        carry, _ = jax.lax.scan(functools.partial(round_, n_inner=n_inner), carry, eps_schedule[:n_h])
+    carry, (mus, rhos, metrics) = jax.lax.scan(
+        functools.partial(round_, n_inner=config.inner_iterations), carry, eps_schedule[n_h:]
+    )
+    u, mu = carry[0], carry[1]
     return u, mu, mus[-1], rhos[-1], metrics[-1]
 
 
