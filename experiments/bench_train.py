@@ -67,11 +67,21 @@ def main(argv=None):
     ap.add_argument("--total-env-steps", type=int, default=None)
     ap.add_argument("--max-wall-s", type=float, default=None, help="stop after this much wall clock")
     ap.add_argument("--run-dir", default=None, help="keep the run folder here (default: a temp dir)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a TrainConfig field of the preset, repeatable")
+    ap.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override an environment setting of the preset, repeatable")
+    ap.add_argument("--no-env-only", action="store_true",
+                    help="skip the environment-only throughput (one env compile fewer)")
+    ap.add_argument("--name", default=None, help="output name (default: the preset's)")
     ap.add_argument("--out", default="benchmarks/")
     args = ap.parse_args(argv)
 
+    cli = sys.modules["endojax_train_cli"]
     preset = presets[args.preset]
-    env, config = preset.make_env(), preset.config
+    config = preset.config.replace(**dict(cli._parse_override(s, preset.config) for s in args.set))
+    env_kw = dict(cli.parse_env_override(s) for s in args.env_set)
+    env = preset.make_env(**env_kw)
     import tempfile
 
     run_dir = Path(args.run_dir) if args.run_dir else Path(tempfile.mkdtemp(prefix="bench_train_"))
@@ -91,6 +101,7 @@ def main(argv=None):
         "hardware": hw,
         "task": f"{preset.env_name} ({args.preset})",
         "preset": args.preset,
+        "env_overrides": {k: repr(v) for k, v in env_kw.items()},
         "train_config": config.to_dict(),
         "wall_clock_s": wall,
         "env_steps": int(res.state.env_steps),
@@ -103,12 +114,13 @@ def main(argv=None):
         "compile_s": max(first_chunk_s - steady_chunk_s, 0.0),
         "curve": [{k: r.get(k) for k in ("env_steps", "wall_clock_s", "success_rate", "return_mean",
                                           "path_ratio_mean", "length_mean")} for r in evals],
-        **env_only_throughput(env, config.num_envs),
     }
+    if not args.no_env_only:
+        out.update(env_only_throughput(env, config.num_envs))
     outdir = Path(args.out)
     outdir.mkdir(parents=True, exist_ok=True)
     tag = hw["device"].replace(" ", "_").replace("/", "_")
-    stem = outdir / f"train_{args.preset}_{tag}"
+    stem = outdir / f"train_{args.name or args.preset}_{tag}"
     stem.with_suffix(".json").write_text(json.dumps(out, indent=2))
     lines = [
         f"# Training benchmark: {out['task']}",
@@ -119,8 +131,10 @@ def main(argv=None):
         f"{wall:.1f} s wall clock (compilation included, about {out['compile_s']:.1f} s).",
         f"- Final deterministic success: {out['success_rate']:.2f} over {out['eval_episodes']} episodes "
         f"(uniform random policy: {out['random_policy_success_rate']:.2f}).",
-        f"- Training loop: {out['train_env_steps_per_s']:.0f} env steps/s steady state; environment alone "
-        f"({config.num_envs} envs, random actions): {out['env_only_env_steps_per_s']:.0f} env steps/s.",
+        f"- Training loop: {out['train_env_steps_per_s']:.0f} env steps/s steady state"
+        + (f"; environment alone ({config.num_envs} envs, random actions): "
+           f"{out['env_only_env_steps_per_s']:.0f} env steps/s." if "env_only_env_steps_per_s" in out else "."),
+        f"- Command: `{' '.join(['python experiments/bench_train.py'] + list(argv if argv is not None else sys.argv[1:]))}`",
         "",
         "| env steps | wall clock (s) | success | return | path ratio | length |",
         "|---:|---:|---:|---:|---:|---:|",

@@ -25,14 +25,18 @@ from typing import Callable
 from brax.envs.base import Env
 
 from endojax.agents.train import TrainConfig, train, train_preset
-from endojax.env.toy import PointNavigation
+from endojax.env.toy import PointNavigation, PointNavigationConfig
 
 
 @dataclasses.dataclass(frozen=True)
 class RunPreset:
-    """An environment factory and the training configuration to run on it."""
+    """An environment factory and the training configuration to run on it.
 
-    make_env: Callable[[], Env]
+    `make_env(**overrides)` builds the environment; keyword overrides (e.g. `n_body=6`,
+    `max_steps=100`, from `--env-set`) replace the preset's own environment settings.
+    """
+
+    make_env: Callable[..., Env]
     config: TrainConfig
     env_name: str
     description: str
@@ -40,20 +44,20 @@ class RunPreset:
 
 PRESETS: dict[str, RunPreset] = {
     "cpu-toy": RunPreset(
-        make_env=PointNavigation,
+        make_env=lambda **kw: PointNavigation(PointNavigationConfig(**kw)),
         config=train_preset("cpu-toy"),
         env_name="PointNavigation",
         description="2D unicycle toy task, small networks; about a minute on 2 CPU cores",
     ),
     "gpu-toy": RunPreset(
-        make_env=PointNavigation,
+        make_env=lambda **kw: PointNavigation(PointNavigationConfig(**kw)),
         config=train_preset("gpu", episode_length=50, replay_capacity_episodes=100_000,
                             total_env_steps=5_000_000),
         env_name="PointNavigation",
         description="toy task at GPU scale (4096 envs, paper-sized networks): trainer throughput",
     ),
     "cpu": RunPreset(
-        make_env=lambda: _arch_env(targets=("lsa",), max_steps=60, n_body=6, n_tip=4),
+        make_env=lambda **kw: _arch_env(**{"targets": ("lsa",), "max_steps": 60, "n_body": 6, "n_tip": 4, **kw}),
         config=train_preset("cpu-toy", num_envs=8, unroll_length=8, episode_length=60,
                             replay_capacity_episodes=200, learning_starts_env_steps=512,
                             random_actions_env_steps=512, total_env_steps=4_096, unrolls_per_chunk=8,
@@ -63,18 +67,16 @@ PRESETS: dict[str, RunPreset] = {
         description="guidewire to the left subclavian on the default arch; a few minutes on 2 CPU cores",
     ),
     "gpu-arch": RunPreset(
-        make_env=lambda: _arch_env(targets=("lcca",), max_steps=200),
+        make_env=lambda **kw: _arch_env(**{"targets": ("lcca",), "max_steps": 200, **kw}),
         config=train_preset("gpu", episode_length=200, replay_capacity_episodes=20_000,
-                            total_env_steps=20_000_000, update_to_data=1 / 256, init_alpha=0.1,
-                            learning_rate=1e-3, eval_episodes=50),
+                            total_env_steps=20_000_000, eval_episodes=50),
         env_name="NavigationEnv(default arch, LCCA, 20-segment wire)",
         description="fixed arch, left common carotid, 4096 envs on one GPU",
     ),
     "gpu-random-arch": RunPreset(
-        make_env=lambda: _bank_env(targets=("bct", "lcca", "lsa"), max_steps=200),
+        make_env=lambda **kw: _bank_env(**{"targets": ("bct", "lcca", "lsa"), "max_steps": 200, **kw}),
         config=train_preset("gpu", episode_length=200, replay_capacity_episodes=20_000,
-                            total_env_steps=50_000_000, update_to_data=1 / 256, init_alpha=0.1,
-                            learning_rate=1e-3, eval_episodes=50),
+                            total_env_steps=50_000_000, eval_episodes=50),
         env_name="NavigationEnv(bank of 64 generated arches, BCT/LCCA/LSA)",
         description="a new generated arch and target per episode, 4096 envs on one GPU",
     ),
@@ -94,6 +96,17 @@ def _bank_env(**kw) -> Env:
     from endojax.env.navigation import make_env
 
     return make_env(make_bank(random_configs(64, seed=0)), **kw)
+
+
+def parse_env_override(text: str) -> tuple[str, object]:
+    """`--env-set KEY=VALUE` -> (key, Python literal or string)."""
+    if "=" not in text:
+        raise SystemExit(f"--env-set expects KEY=VALUE, got {text!r}")
+    key, raw = text.split("=", 1)
+    try:
+        return key, ast.literal_eval(raw)
+    except (ValueError, SyntaxError):
+        return key, raw
 
 
 def _parse_override(text: str, config: TrainConfig) -> tuple[str, object]:
@@ -131,6 +144,9 @@ def main(argv=None):
                     help="leave the replay buffer out of checkpoints (smaller; resume is then approximate)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a TrainConfig field (Python literal), repeatable")
+    ap.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override an environment setting of the preset (NavigationConfig or "
+                         "GuidewireConfig field, e.g. n_body=6), repeatable")
     ap.add_argument("--export", default=None, metavar="DIR", help="also export the final policy to DIR")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
@@ -150,7 +166,8 @@ def main(argv=None):
     run_dir = Path(args.run_dir or f"runs/{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
     if args.resume and args.run_dir is None:
         raise SystemExit("--resume needs --run-dir")
-    result = train(preset.make_env(), config, run_dir, resume=args.resume,
+    env_kw = dict(parse_env_override(s) for s in args.env_set)
+    result = train(preset.make_env(**env_kw), config, run_dir, resume=args.resume,
                    total_env_steps=args.total_env_steps, progress=not args.no_progress,
                    env_name=preset.env_name)
     s = result.summary
