@@ -15,6 +15,17 @@ Layout of the parameters (a dict, so that each loss can take the part it trains)
   or a deterministic head `tanh(MLP(z))` (DDPG).
 * `q`: `num_critics` independent MLPs (3 x 400 ReLU) on `concat(z, a)` -> `(..., num_critics)`.
 
+Image observations (`NetworkConfig.image_shape = (H, W)`): the flat observation is
+`[state (S,), frame (H * W,)]`, the frame a fluoroscopy image in [0, 1] flattened row-major
+(as `endojax.env.image_obs` builds it). The embedder then starts with an image encoder
+(`endojax.perception.detector.ImageEncoder`): `x_t = [state_t, f_img(frame_t)]` of size
+`S + image_features` feeds the LSTM (or is z itself without it), and its parameters are
+`{"image": encoder, "lstm": LSTM ({} if not recurrent)}`. Being part of the embedder, the
+encoder is trained by the critic loss only and the actor sees `stop_gradient(z)`; with
+`image_trunk_frozen` its convolutional trunk gets no gradient (a pre-trained detector's, see
+`endojax.agents.train.TrainConfig.image_encoder`) and only its Dense/LayerNorm head trains.
+Over a sequence the encoder runs once on all `B * T` frames, outside the LSTM's time scan.
+
 The LSTM carry is `(c, h)`, each `(..., lstm_hidden)`. The carry is reset to zeros
 before an observation that starts an episode (`is_first`), in acting and in training
 alike, so a sequence crossing an episode boundary behaves exactly like a fresh episode
@@ -24,7 +35,7 @@ after the boundary.
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from typing import Optional, Sequence
 
 import flax.linen as nn
 import jax
@@ -46,6 +57,10 @@ class NetworkConfig:
       num_critics: number of Q heads (2 for clipped double-Q).
       policy_kind: "gaussian" (SAC) or "deterministic" (DDPG).
       log_std_min / log_std_max: clip range of the Gaussian log standard deviation.
+      image_shape: (H, W) if the last H * W observation entries are a frame (see the module
+        docstring), else None (a state-only observation).
+      image_features: size of f_img; image_channels: the encoder trunk's widths per level;
+      image_norm: GroupNorm in the trunk; image_trunk_frozen: no gradient into the trunk.
     """
 
     observation_size: int
@@ -57,8 +72,27 @@ class NetworkConfig:
     policy_kind: str = "gaussian"
     log_std_min: float = -20.0
     log_std_max: float = 2.0
+    image_shape: Optional[tuple[int, int]] = None
+    image_features: int = 64
+    image_channels: tuple[int, ...] = (16, 32, 64, 64)
+    image_norm: bool = True
+    image_trunk_frozen: bool = False
 
     def __post_init__(self):
+        object.__setattr__(self, "image_channels", tuple(int(c) for c in self.image_channels))
+        if self.image_shape is not None:
+            shape = tuple(int(n) for n in self.image_shape)
+            object.__setattr__(self, "image_shape", shape)
+            if len(shape) != 2 or min(shape) < 1 or self.image_features < 1 or not self.image_channels:
+                raise ValueError(
+                    f"NetworkConfig: image_shape={self.image_shape} must be (H, W) >= 1, with "
+                    f"image_features ({self.image_features}) >= 1 and image_channels non-empty."
+                )
+            if shape[0] * shape[1] >= self.observation_size:
+                raise ValueError(
+                    f"NetworkConfig: observation_size {self.observation_size} must exceed the frame's "
+                    f"{shape[0]} x {shape[1]} entries (the observation is [state, frame])."
+                )
         if self.observation_size < 1 or self.action_size < 1:
             raise ValueError(
                 f"NetworkConfig: observation_size ({self.observation_size}) and action_size "
@@ -76,8 +110,23 @@ class NetworkConfig:
         object.__setattr__(self, "hidden_layers", tuple(int(h) for h in self.hidden_layers))
 
     @property
+    def image_size(self) -> int:
+        """Entries of the flattened frame at the end of the observation (0: no image)."""
+        return 0 if self.image_shape is None else self.image_shape[0] * self.image_shape[1]
+
+    @property
+    def state_size(self) -> int:
+        """Entries of the observation before the frame (all of it without an image)."""
+        return self.observation_size - self.image_size
+
+    @property
+    def input_size(self) -> int:
+        """Size of the LSTM's input x_t: the observation, its frame replaced by f_img."""
+        return self.state_size + (self.image_features if self.image_shape is not None else 0)
+
+    @property
     def embedding_size(self) -> int:
-        return self.lstm_hidden if self.recurrent else self.observation_size
+        return self.lstm_hidden if self.recurrent else self.input_size
 
     @property
     def carry_size(self) -> int:
@@ -87,6 +136,9 @@ class NetworkConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["hidden_layers"] = list(self.hidden_layers)
+        d["image_channels"] = list(self.image_channels)
+        if self.image_shape is not None:
+            d["image_shape"] = list(self.image_shape)
         return d
 
     @classmethod
@@ -97,6 +149,8 @@ class NetworkConfig:
             raise ValueError(f"NetworkConfig: unknown fields {sorted(unknown)}.")
         d = dict(d)
         d["hidden_layers"] = tuple(d.get("hidden_layers", (400, 400, 400)))
+        if d.get("image_shape") is not None:
+            d["image_shape"] = tuple(d["image_shape"])
         return cls(**d)
 
 
@@ -207,17 +261,27 @@ class ActorCriticNetworks:
     def _q(self) -> QHeads:
         return QHeads(self.config.hidden_layers, self.config.num_critics)
 
+    @property
+    def _encoder(self) -> nn.Module:
+        from endojax.perception.detector import ImageEncoder  # (only image observations need it)
+
+        c = self.config
+        return ImageEncoder(c.image_features, c.image_channels, c.image_norm, freeze_trunk=c.image_trunk_frozen)
+
     # --- construction ---------------------------------------------------------------
     def init(self, key: jax.Array) -> dict:
         """Fresh parameters `{"embedder", "policy", "q"}` (embedder `{}` if not recurrent)."""
         c = self.config
         k_emb, k_pi, k_q = jax.random.split(key, 3)
-        obs = jnp.zeros((1, c.observation_size))
+        x = jnp.zeros((1, c.input_size))
         z = jnp.zeros((1, c.embedding_size))
         a = jnp.zeros((1, c.action_size))
         emb = (
-            self._embedder.init(k_emb, self.initial_carry((1,)), obs) if c.recurrent else {}
+            self._embedder.init(k_emb, self.initial_carry((1,)), x) if c.recurrent else {}
         )
+        if c.image_shape is not None:
+            k_img = jax.random.fold_in(k_emb, 1)
+            emb = {"image": self._encoder.init(k_img, jnp.zeros((1, *c.image_shape))), "lstm": emb}
         return {
             "embedder": emb,
             "policy": self._policy.init(k_pi, z),
@@ -230,15 +294,31 @@ class ActorCriticNetworks:
         return (zeros, zeros)
 
     # --- embedder -------------------------------------------------------------------
+    def features(self, emb_params, obs: jax.Array) -> jax.Array:
+        """The LSTM's input: obs (..., D) -> (..., input_size); the frame (if any) -> f_img."""
+        c = self.config
+        if c.image_shape is None:
+            return obs
+        state, frame = obs[..., : c.state_size], obs[..., c.state_size :]
+        frame = frame.reshape(*obs.shape[:-1], *c.image_shape)
+        return jnp.concatenate([state, self._encoder.apply(emb_params["image"], frame)], axis=-1)
+
+    def _lstm_params(self, emb_params):
+        return emb_params["lstm"] if self.config.image_shape is not None else emb_params
+
+    def _step_features(self, emb_params, carry: Carry, x: jax.Array, is_first: jax.Array):
+        """embed_step on features x (B, input_size) already computed."""
+        keep = 1.0 - is_first.astype(jnp.float32)[..., None]
+        carry = jax.tree.map(lambda c: c * keep, carry)
+        if not self.config.recurrent:
+            return carry, x
+        return self._embedder.apply(self._lstm_params(emb_params), carry, x)
+
     def embed_step(
         self, emb_params, carry: Carry, obs: jax.Array, is_first: jax.Array
     ) -> tuple[Carry, jax.Array]:
         """One step. obs (B, D), is_first (B,) -> carry, z (B, Z). Resets carry on is_first."""
-        keep = 1.0 - is_first.astype(jnp.float32)[..., None]
-        carry = jax.tree.map(lambda x: x * keep, carry)
-        if not self.config.recurrent:
-            return carry, obs
-        return self._embedder.apply(emb_params, carry, obs)
+        return self._step_features(emb_params, carry, self.features(emb_params, obs), is_first)
 
     def embed_sequence(
         self, emb_params, carry: Carry, obs: jax.Array, is_first: jax.Array
@@ -253,11 +333,15 @@ class ActorCriticNetworks:
         """
 
         def step(c, xs):
-            o, f = xs
-            c, z = self.embed_step(emb_params, c, o, f)
+            x, f = xs
+            c, z = self._step_features(emb_params, c, x, f)
             return c, (z, c)
 
-        xs = (jnp.swapaxes(obs, 0, 1), jnp.swapaxes(is_first, 0, 1))
+        # The image encoder (if any) runs once on all B * T frames, outside the time scan: one
+        # large batched convolution, rather than T small ones (XLA:CPU is also ~20x slower on
+        # convolutions inside a scan body, docs/perception.md).
+        x = self.features(emb_params, obs)
+        xs = (jnp.swapaxes(x, 0, 1), jnp.swapaxes(is_first, 0, 1))
         _, (z, carries) = jax.lax.scan(step, carry, xs)
         swap = lambda x: jnp.swapaxes(x, 0, 1)
         return swap(z), jax.tree.map(swap, carries)
@@ -269,9 +353,10 @@ class ActorCriticNetworks:
         also at episode ends), so it is fed to the carry after step t, without reset.
         Args: carries (B, T, H) each; next_obs (B, T, D). Returns (B, T, Z).
         """
+        x = self.features(emb_params, next_obs)
         if not self.config.recurrent:
-            return next_obs
-        _, z = self._embedder.apply(emb_params, carries, next_obs)
+            return x
+        _, z = self._embedder.apply(self._lstm_params(emb_params), carries, x)
         return z
 
     # --- heads ----------------------------------------------------------------------

@@ -26,6 +26,14 @@ limit; such steps bootstrap). Pass the *unwrapped* env (no Brax `VmapWrapper` /
 `AutoResetWrapper`: the trainer vmaps and resets itself, because Brax's auto-reset
 replaces the final observation the critic needs, and restarts from one cached state).
 
+Image observations: an environment with an `image_shape` attribute (H, W) (e.g.
+`endojax.env.image_obs.ImageObservationWrapper`) has flat observations `[state, frame]`, the
+frame's H * W pixels last. The networks then encode the frame inside the embedder
+(`endojax.agents.networks`), trained with the critic loss (`TrainConfig.image_encoder =
+"trained"`) or with the trunk frozen after detector pre-training (`"frozen"`), observation
+normalisation (if on) touches the state part only, and the replay stores the frames of `obs`
+and `next_obs` (float32: size `replay_capacity_episodes` for the memory, docs/perception.md).
+
 Several devices (`TrainConfig.devices`; default: all visible ones): the same jitted
 program runs over a one-axis `Mesh` ("data", see `endojax.agents.distributed`). The
 per-environment collector state (env states, LSTM carries) and the replay buffer (its
@@ -75,6 +83,15 @@ class TrainConfig:
       lstm_hidden, hidden_layers: embedder size (700) and head MLPs (3 x 400).
       num_critics: Q heads; None = 2 for SAC (clipped double-Q), 1 for DDPG.
       log_std_min, log_std_max: Gaussian log-std clip range.
+    Image observations (used only when the environment has an `image_shape`):
+      image_encoder: "trained" (the whole CNN encoder trains with the critic loss) or "frozen"
+        (its trunk is a pre-trained tip detector's, `image_encoder_init`, and gets no gradient;
+        only the encoder's Dense/LayerNorm head trains with the critic loss).
+      image_features: size of f_img. image_channels: trunk widths (taken from the detector when
+        `image_encoder_init` is set).
+      image_encoder_init: directory of a detector saved by `perception.detector.save_detector`
+        (experiments/train_tip_detector.py) whose trunk initialises the encoder; required by
+        "frozen", optional (recommended) for "trained". Its frames must be the env's size.
     Optimisation (Adam for critic+embedder, actor and temperature):
       learning_rate: initial step size (3.22e-4), decayed linearly to
         `lr_end_factor` (0.15) x over `lr_decay_env_steps` (6e6) ENVIRONMENT steps.
@@ -128,6 +145,11 @@ class TrainConfig:
     log_std_min: float = -20.0
     log_std_max: float = 2.0
 
+    image_encoder: str = "trained"
+    image_features: int = 64
+    image_channels: tuple[int, ...] = (16, 32, 64, 64)
+    image_encoder_init: Optional[str] = None
+
     learning_rate: float = 3.22e-4
     lr_end_factor: float = 0.15
     lr_decay_env_steps: int = 6_000_000
@@ -165,6 +187,14 @@ class TrainConfig:
 
     def __post_init__(self):
         object.__setattr__(self, "hidden_layers", tuple(int(h) for h in self.hidden_layers))
+        object.__setattr__(self, "image_channels", tuple(int(c) for c in self.image_channels))
+        if self.image_encoder not in ("trained", "frozen"):
+            raise ValueError(f"TrainConfig.image_encoder must be 'trained' or 'frozen', got {self.image_encoder!r}.")
+        if self.image_encoder == "frozen" and not self.image_encoder_init:
+            raise ValueError(
+                "TrainConfig.image_encoder='frozen' needs image_encoder_init: the directory of a "
+                "trained tip detector (experiments/train_tip_detector.py) whose trunk is frozen."
+            )
         if self.algorithm not in ("sac", "ddpg"):
             raise ValueError(f"TrainConfig.algorithm must be 'sac' or 'ddpg', got {self.algorithm!r}.")
         for name in ("num_envs", "unroll_length", "episode_length", "batch_size",
@@ -210,8 +240,16 @@ class TrainConfig:
             return self.num_critics
         return 2 if self.algorithm == "sac" else 1
 
-    def network_config(self, observation_size: int, action_size: int) -> NetworkConfig:
+    def network_config(self, observation_size: int, action_size: int,
+                       image_shape: Optional[tuple[int, int]] = None, image_channels=None,
+                       image_norm: bool = True) -> NetworkConfig:
+        """The networks for an env; `image_shape` (H, W) if its observation ends in a frame."""
         return NetworkConfig(
+            image_shape=image_shape,
+            image_features=self.image_features,
+            image_channels=self.image_channels if image_channels is None else image_channels,
+            image_norm=image_norm,
+            image_trunk_frozen=image_shape is not None and self.image_encoder == "frozen",
             observation_size=observation_size,
             action_size=action_size,
             recurrent=self.recurrent,
@@ -234,6 +272,7 @@ class TrainConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["hidden_layers"] = list(self.hidden_layers)
+        d["image_channels"] = list(self.image_channels)
         return d
 
     @classmethod
@@ -270,13 +309,19 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
         eval_episodes=50,
         checkpoint_every_chunks=10,
     ),
-    # Many environments on one GPU: large batches, paper-sized networks.
+    # Many environments on one GPU: large batches, paper-sized networks. The temperature
+    # starts at 0.1 and the step size at 1e-3: with the published alpha_0 = 1 and 3.22e-4
+    # the entropy bonus outweighs a sparse unit reward for the few thousand updates a
+    # minutes-long run makes (PointNavigation, 256 envs: 0% success after 400k steps vs
+    # 72% after 65k; measured on CPU, 2026-12-13).
     "gpu": TrainConfig(
         reset_mode="unroll",
         num_envs=4096,
         unroll_length=16,
         batch_size=512,
-        update_to_data=1 / 1024,
+        learning_rate=1e-3,
+        init_alpha=0.1,
+        update_to_data=1 / 256,
         learning_starts_env_steps=200_000,
         random_actions_env_steps=200_000,
         unrolls_per_chunk=4,
@@ -473,11 +518,62 @@ def _check_divisible(cfg: TrainConfig, n_dev: int) -> None:
         )
 
 
+def _image_setup(env: Env, cfg: TrainConfig, obs_size: int):
+    """(image_shape or None, trunk widths, GroupNorm, pre-trained trunk params or None) for `env`."""
+    shape = getattr(env, "image_shape", None)  # (Brax wrappers forward attribute look-ups)
+    if shape is None:
+        return None, None, True, None
+    shape = tuple(int(n) for n in shape)
+    if len(shape) != 2 or shape[0] * shape[1] >= obs_size:
+        raise ValueError(f"make_train: {type(env).__name__}.image_shape={shape} must be (H, W) with "
+                         f"H * W < observation_size ({obs_size}): the observation is [state, frame].")
+    if not cfg.image_encoder_init:
+        return shape, None, True, None
+    from endojax.perception import detector as det
+
+    det_params, det_cfg = det.load_detector(cfg.image_encoder_init)
+    if tuple(det_cfg.fluoro.shape) != shape:
+        raise ValueError(
+            f"make_train: the detector in {cfg.image_encoder_init} reads {det_cfg.fluoro.shape} frames, "
+            f"the environment renders {shape}: use a detector trained at the env's frame size."
+        )
+    return shape, det_cfg.channels, det_cfg.norm, det_params["trunk"]
+
+
+def _with_trunk(agent, trunk):
+    """Agent state whose image encoder trunk (online and target) is `trunk`. The optimiser
+    states need no change: Adam's initial moments are zeros of the same shapes."""
+
+    def put(params):
+        emb = params["embedder"]
+        # (a copy each: params and target_params must not share buffers, the chunk donates them)
+        image = {"params": {**emb["image"]["params"], "trunk": jax.tree.map(jnp.copy, trunk)}}
+        return {**params, "embedder": {**emb, "image": image}}
+
+    return agent.replace(params=put(agent.params), target_params=put(agent.target_params))
+
+
+def _update_state_norm(obs_norm, obs, state_size: int):
+    """Running statistics of the state part of `obs (..., D)` only. A frame after it keeps
+    mean 0 and std 1 (m2 = count), so normalising leaves its pixels raw, here and in an
+    exported policy (which normalises the whole observation with these statistics)."""
+    D = obs_norm.mean.shape[0]
+    if state_size == D:
+        return normalization.update_obs_norm(obs_norm, obs)
+    S = state_size
+    sub = normalization.update_obs_norm(
+        normalization.ObsNormState(obs_norm.count, obs_norm.mean[:S], obs_norm.m2[:S]), obs[..., :S])
+    return normalization.ObsNormState(
+        count=sub.count, mean=jnp.zeros((D,), jnp.float32).at[:S].set(sub.mean),
+        m2=jnp.full((D,), sub.count, jnp.float32).at[:S].set(sub.m2))
+
+
 def make_train(env: Env, config: TrainConfig) -> Trainer:
     """Build the jitted training functions for `env` (see the module docstring)."""
     obs_size, act_size = _check_env(env)
     cfg = config
-    net_cfg = cfg.network_config(obs_size, act_size)
+    image_shape, image_channels, image_norm, image_trunk = _image_setup(env, cfg, obs_size)
+    net_cfg = cfg.network_config(obs_size, act_size, image_shape, image_channels, image_norm)
     networks = ActorCriticNetworks(net_cfg)
     optimizer = sac.make_optimizer(cfg.max_grad_norm)
     N, T, B = cfg.num_envs, cfg.unroll_length, cfg.burn_in
@@ -539,6 +635,8 @@ def make_train(env: Env, config: TrainConfig) -> Trainer:
     def init(key: jax.Array) -> TrainState:
         k_agent, k_env, k_run = jax.random.split(key, 3)
         agent = algo.init(networks, k_agent, algo_cfg, optimizer)
+        if image_trunk is not None:
+            agent = _with_trunk(agent, image_trunk)
         env_state = v_reset(jax.random.split(k_env, N))
         spec = replay.sequence_spec(cfg.sequence_length, obs_size, act_size, net_cfg.carry_size)
         tail = {k: jnp.zeros((N, B, *v.shape[1:]), v.dtype) for k, v in spec.items() if k != "carry"}
@@ -661,7 +759,7 @@ def make_train(env: Env, config: TrainConfig) -> Trainer:
         col, seq, stats = collect(state, k_collect)
         obs_norm = state.obs_norm
         if cfg.normalize_observations:
-            obs_norm = normalization.update_obs_norm(obs_norm, seq["obs"][:, B:])
+            obs_norm = _update_state_norm(obs_norm, seq["obs"][:, B:], net_cfg.state_size)
         state = state.replace(obs_norm=obs_norm, replay=replay.insert(state.replay, seq),
                               collector=col, key=key, env_steps=state.env_steps + N * T)
         return state, stats, k_update
@@ -730,9 +828,10 @@ def make_train(env: Env, config: TrainConfig) -> Trainer:
         def step(carry, t):
             st, lstm, active, acc = carry
             lstm, action = policy_step(params, obs_norm, lstm, st.obs, (t == 0) * jnp.ones((E,)))
-            if random_policy:
-                action = jax.random.uniform(jax.random.fold_in(k_random, t), (E, act_size),
-                                            minval=-1.0, maxval=1.0)
+            # (a traced switch, not a static one: the trained and the random evaluation share
+            # one compiled program, which matters when the env step takes minutes to compile)
+            action = jnp.where(random_policy, jax.random.uniform(
+                jax.random.fold_in(k_random, t), (E, act_size), minval=-1.0, maxval=1.0), action)
             ns = v_step(st, action)
             done = (ns.done > 0.5) | (t + 1 >= cfg.episode_length)
             ending = active & done
@@ -774,7 +873,7 @@ def make_train(env: Env, config: TrainConfig) -> Trainer:
         networks=networks,
         init=jit_init,
         chunk=jit_chunk,
-        evaluate=jax.jit(evaluate, static_argnames="random_policy"),
+        evaluate=jax.jit(evaluate),
         policy_step=jax.jit(policy_step),
         collect=jit_collect,
         update=jit_update,

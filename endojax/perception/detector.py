@@ -166,16 +166,22 @@ class ImageEncoder(nn.Module):
     Attributes:
       features: size of f_img.
       channels, norm: trunk widths and GroupNorm switch (use the detector's to initialise from it).
+      freeze_trunk: stop gradients at the trunk's output, so that its parameters (e.g. copied from a
+        trained detector by `encoder_params_from_detector`) get exactly zero gradient; the
+        Dense/LayerNorm head still trains.
     """
 
     features: int = 64
     channels: Sequence[int] = (16, 32, 64, 64)
     norm: bool = True
+    freeze_trunk: bool = False
 
     @nn.compact
     def __call__(self, image: jax.Array) -> jax.Array:
         x, lead = _as_batch(image)
         deep = ConvTrunk(tuple(self.channels), self.norm, name="trunk")(x)[-1]  # (B, h, w, C)
+        if self.freeze_trunk:
+            deep = jax.lax.stop_gradient(deep)
         b, h, w, c = deep.shape
         attn = jax.nn.softmax(deep.reshape(b, h * w, c), axis=1)  # spatial softmax per channel
         rows, cols = jnp.meshgrid(jnp.linspace(-1.0, 1.0, h), jnp.linspace(-1.0, 1.0, w), indexing="ij")

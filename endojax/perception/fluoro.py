@@ -358,18 +358,24 @@ def _tissue(config: FluoroConfig, key: jax.Array) -> jax.Array:
 
 
 def render_with_lumen(lumen_mm: jax.Array, wire_points_mm: jax.Array, rot: jax.Array, config: FluoroConfig,
-                      key: jax.Array, wire_diameter_mm: jax.Array | float | None = None) -> jax.Array:
+                      key: jax.Array, wire_diameter_mm: jax.Array | float | None = None,
+                      tissue_key: jax.Array | None = None) -> jax.Array:
     """(H, W) float32 frame in [0, 1] from a precomputed lumen path-length map (the per-step renderer).
 
     Args:
       lumen_mm: (H, W) from `lumen_path_length` / `lumen_bank` for the same view and config.
       wire_points_mm: (n+1, 3) wire polyline [mm]; rot: (3, 3); key: PRNG key (texture and noise).
       wire_diameter_mm: () or (n,) [mm]; None: `config.wire_diameter_mm`.
+      tissue_key: PRNG key of the tissue texture alone (None: drawn from `key`). A patient's
+        texture does not change from frame to frame: pass one key per episode here and a fresh
+        `key` per frame (the noise), as `endojax.env.image_obs` does.
     """
     if lumen_mm.shape != config.shape:
         raise ValueError(f"lumen_mm has shape {lumen_mm.shape}, the config renders {config.shape}: "
                          "compute it with lumen_path_length(tree, rot, config) for this config")
     k_tex, k_q, k_e = jax.random.split(key, 3)
+    if tissue_key is not None:
+        k_tex = tissue_key
     wire_mm = wire_path_length(wire_points_mm, rot, config, wire_diameter_mm)
     intensity = _tissue(config, k_tex) * jnp.exp(-config.contrast_mu_per_mm * lumen_mm
                                                  - config.wire_mu_per_mm * wire_mm)
