@@ -1,0 +1,631 @@
+"""Batched, jitted evaluation rollouts of a policy (optionally NMPC-refined) on a NavigationEnv.
+
+One call of the compiled program runs a block of `B` independent episodes ("lanes") from
+fixed reset keys for up to `max_steps` control steps in ONE `lax.scan` (nothing returns to
+Python per step). Each lane has its own
+
+    reset_key (2,) uint32   the env.reset key: anatomy, target and randomisation of the episode
+    policy_key (2,) uint32  the policy-sampling stream (used only where stochastic)
+    stochastic ()  bool     sample the Gaussian policy (tanh(mean + std * eps)) instead of tanh(mean)
+    refine ()      bool     execute the NMPC-refined intent (endojax.control.refine) instead of u_RL
+    lambda_mpc ()  float    the refinement weight of that lane's NMPC
+
+so one program serves the lambda ablation (lanes = lambdas x episodes), the trajectory study
+(lanes = methods x rollouts from one start) and the anatomy comparison (lanes = targets x
+methods x episodes). `Evaluator.run` pads the lanes to a whole number of blocks, so every
+experiment with the same env, policy network and block size reuses one compiled program.
+
+Finished episodes are frozen (their state and statistics stop changing), as in the trainer's
+evaluation; per-episode metrics are the env's metrics on the step the episode ended
+(success, path ratio, wall force, ...). Added here, over the steps each episode ran:
+intervention of the refinement (R-norm and per component, mm/s and rad/s), the NMPC's
+predicted distance-to-centreline violation (mm), and the tip's wall clearance (mm; from the
+env's lumen SDF) with the number of steps closer than `d_min_mm` to the wall.
+
+Intents in physical units: u_RL = a * env.action_limits ([mm/s, rad/s]); the executed refined
+action is u_exec / env.action_limits (clipped to [-1, 1], so the env applies u_exec).
+
+The module also holds the experiments' plumbing: loading a policy's parameters from a policy
+folder, checkpoint or run folder (`load_policy_params`), reset keys that give a chosen target
+(`keys_for_target`), time-boxed resumable training (`train_with_budget`) and result folders.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from endojax.agents.networks import ActorCriticNetworks, NetworkConfig, squashed_gaussian
+from endojax.control import nmpc
+from endojax.control.refine import RefineCarry, init_carry, refine
+
+
+# ----------------------------------------------------------------------------- policies
+@dataclasses.dataclass(frozen=True)
+class PolicySpec:
+    """The static part of a policy (hashable): network structure and observation normalisation."""
+
+    network_config: NetworkConfig
+    normalize: bool
+    clip: float = 10.0
+    algorithm: str = "sac"
+
+    @property
+    def gaussian(self) -> bool:
+        return self.network_config.policy_kind == "gaussian"
+
+
+class LoadedPolicy(NamedTuple):
+    spec: PolicySpec
+    params: dict  # {"embedder", "policy", "obs_norm": {"mean", "std"}} (numpy leaves)
+    meta: dict  # policy.json
+    folder: Path
+
+
+def load_policy_params(source: str | Path, export_dir: Optional[str | Path] = None) -> LoadedPolicy:
+    """Parameters of a policy folder (export_policy), a checkpoint folder or a run folder.
+
+    A checkpoint or run folder is first exported (to `export_dir`, default a temporary folder)
+    with `endojax.agents.policy.export_policy`; the folder is then validated by `load_policy`
+    (checksums, versions, shapes) and its params.msgpack read.
+    """
+    import flax.serialization
+
+    from endojax.agents.policy import export_policy, load_policy
+
+    src = Path(source)
+    if not (src / "policy.json").exists():
+        out = Path(export_dir) if export_dir is not None else Path(tempfile.mkdtemp(prefix="endojax-policy-"))
+        src = export_policy(src, out)
+    pol = load_policy(src)
+    raw = flax.serialization.msgpack_restore((src / "params.msgpack").read_bytes())
+    norm = pol.meta["observation_normalization"]
+    spec = PolicySpec(pol.network_config, bool(norm["enabled"]), float(norm.get("clip", 10.0)),
+                      pol.meta.get("algorithm", "sac"))
+    return LoadedPolicy(spec, raw, pol.meta, src)
+
+
+# ----------------------------------------------------------------------------- lanes
+class Lanes(NamedTuple):
+    """Per-episode settings, leading axis B (see the module docstring)."""
+
+    reset_key: Any
+    policy_key: Any
+    stochastic: Any
+    refine: Any
+    lambda_mpc: Any
+
+    @property
+    def size(self) -> int:
+        return int(np.shape(self.reset_key)[0])
+
+
+def make_lanes(reset_keys, policy_keys=None, stochastic=False, refine_on=False, lambda_mpc=0.0) -> Lanes:
+    """Lanes from (B, 2) reset keys; scalars broadcast. policy_keys default: fold_in(reset_key, 1)."""
+    reset_keys = np.asarray(reset_keys, np.uint32).reshape(-1, 2)
+    b = reset_keys.shape[0]
+    if policy_keys is None:
+        policy_keys = np.asarray(jax.vmap(lambda k: jax.random.fold_in(k, 1))(jnp.asarray(reset_keys)))
+    return Lanes(reset_keys, np.asarray(policy_keys, np.uint32).reshape(b, 2),
+                 np.broadcast_to(np.asarray(stochastic, bool), (b,)).copy(),
+                 np.broadcast_to(np.asarray(refine_on, bool), (b,)).copy(),
+                 np.broadcast_to(np.asarray(lambda_mpc, np.float32), (b,)).copy())
+
+
+def concat_lanes(*parts: Lanes) -> Lanes:
+    return Lanes(*(np.concatenate([getattr(p, f) for p in parts]) for f in Lanes._fields))
+
+
+def _target_index_of_key(key: jax.Array, n_targets: int) -> jax.Array:
+    # Mirrors NavigationEnv.reset: k_anat, k_tgt, ... = split(rng, 5); randint(k_tgt, (), 0, n).
+    # The rollout records the target each episode really got, and `Evaluator.run` checks it,
+    # so a change in the env's key use fails loudly instead of mislabelling episodes.
+    k_tgt = jax.random.split(key, 5)[1]
+    return jax.random.randint(k_tgt, (), 0, n_targets)
+
+
+def keys_for_target(env, target: str, n: int, seed: int) -> np.ndarray:
+    """(n, 2) reset keys fold_in(PRNGKey(seed), i), i = 0, 1, ..., kept when the env draws `target`."""
+    names = tuple(env.config.targets)
+    if target not in names:
+        raise ValueError(f"keys_for_target: {target!r} is not one of the env's targets {names}")
+    want = names.index(target)
+    base = jax.random.PRNGKey(seed)
+    found, start = [], 0
+    while len(found) < n:
+        idx = jnp.arange(start, start + 4 * n * len(names) + 16)
+        keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(idx)
+        tgt = np.asarray(jax.vmap(lambda k: _target_index_of_key(k, len(names)))(keys))
+        found.extend(np.asarray(keys)[tgt == want].tolist())
+        start = int(idx[-1]) + 1
+    return np.asarray(found[:n], np.uint32)
+
+
+# ----------------------------------------------------------------------------- NMPC
+def nmpc_config_for_env(env, **overrides) -> nmpc.NMPCConfig:
+    """The default NMPC with the env's actuator limits and control period (dt = 1 / control_hz)."""
+    v, w = (float(x) for x in np.asarray(env.action_limits))
+    kw = dict(v_min_mm_s=-v, v_max_mm_s=v, omega_min_rad_s=-w, omega_max_rad_s=w, dt_s=env.config.control_dt_s)
+    kw.update(overrides)
+    return nmpc.default_config(**kw)
+
+
+# ----------------------------------------------------------------------------- rollout
+EPISODE_EXTRAS = ("return_accumulated", "length", "target", "anatomy", "intervention_norm_mean", "intervention_v_mm_s_mean",
+                  "intervention_omega_rad_s_mean", "nmpc_d_violation_max_mm", "clearance_min_mm",
+                  "near_wall_steps")
+
+
+@dataclasses.dataclass
+class Evaluator:
+    """A compiled evaluation program for one (env, policy structure, NMPC config, block, max_steps).
+
+    run(params, lanes) -> dict of numpy arrays, leading axis = lanes.size:
+      every env metric at the episode's end (success, failure, steps, path_ratio, return,
+      wall_force_mean_un, wall_force_max_un, penetration_max_mm, inserted_mm, boundary_violation),
+      and EPISODE_EXTRAS; with record=True also "tip_mm" (B, max_steps + 1, 3) and "tip_xy"
+      (B, max_steps + 1, 2) (image plane) and "traj_len" (B,) = 1 + length (valid points).
+    """
+
+    env: Any
+    spec: PolicySpec
+    nmpc_config: Optional[nmpc.NMPCConfig]
+    block: int
+    max_steps: int
+    record: bool
+    _program: Any = None
+    compile_s: float = 0.0
+    run_s: float = 0.0
+
+    def __post_init__(self):
+        self._program = jax.jit(_build_program(self.env, self.spec, self.nmpc_config, self.block,
+                                               self.max_steps, self.record))
+
+    def run(self, params: dict, lanes: Lanes) -> dict:
+        b = lanes.size
+        n_blocks = max(1, math.ceil(b / self.block))
+        pad = n_blocks * self.block - b
+        # Padding lanes repeat the first lane; their results are dropped.
+        padded = Lanes(*(np.concatenate([f, np.repeat(f[:1], pad, axis=0)]) if pad else f for f in lanes))
+        params = jax.tree.map(jnp.asarray, params)
+        outs = []
+        for i in range(n_blocks):
+            sl = slice(i * self.block, (i + 1) * self.block)
+            block = Lanes(*(jnp.asarray(f[sl]) for f in padded))
+            t0 = time.perf_counter()
+            out = jax.device_get(self._program(params, block))
+            dt = time.perf_counter() - t0
+            if i == 0 and self.compile_s == 0.0:
+                self.compile_s = dt  # first call: compile + run
+            else:
+                self.run_s += dt
+            outs.append(out)
+        res = {k: np.concatenate([o[k] for o in outs])[:b] for k in outs[0]}
+        want = np.asarray(jax.vmap(lambda k: _target_index_of_key(k, len(self.env.config.targets)))(
+            jnp.asarray(lanes.reset_key)))
+        got = np.asarray(self.env.target_ids)[want]
+        if not np.array_equal(got, res["target"]):
+            raise RuntimeError("Evaluator: the env drew other targets than keys_for_target predicted; "
+                               "NavigationEnv.reset changed its key use (update _target_index_of_key).")
+        return res
+
+
+def _build_program(env, spec: PolicySpec, ncfg: Optional[nmpc.NMPCConfig], block: int, max_steps: int,
+                   record: bool):
+    networks = ActorCriticNetworks(spec.network_config)
+    limits = jnp.asarray(env.action_limits, jnp.float32)
+    metric_names = sorted(jax.eval_shape(env.reset, jax.random.PRNGKey(0)).metrics)
+    v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
+    d_min = float(env.config.d_min_mm)
+    B = block
+
+    def clearance(info):
+        def one(idx, p):
+            return -env.sdf_fn(env.anatomy(idx))(p)
+
+        return jax.vmap(one)(info["anatomy"], info["tip_mm"])
+
+    def policy_action(params, lstm, obs, keys, stochastic, t):
+        if spec.normalize:
+            n = params["obs_norm"]
+            obs = jnp.clip((obs - n["mean"]) / n["std"], -spec.clip, spec.clip)
+        lstm, z = networks.embed_step(params["embedder"], lstm, obs, jnp.zeros((B,), jnp.float32))
+        a_det = networks.deterministic_action(params["policy"], z)
+        if not spec.gaussian:
+            return lstm, a_det  # DDPG: the actor is deterministic
+        mean, log_std = networks.policy_outputs(params["policy"], z)
+        eps = jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, t), (spec.network_config.action_size,)))(keys)
+        a_sto, _ = squashed_gaussian(mean, log_std, eps)
+        return lstm, jnp.where(stochastic[:, None], a_sto, a_det)
+
+    if ncfg is not None:
+        base_w = nmpc.cost_weights(ncfg, jnp.float32)
+
+        def refine_one(u_rl, warm, tip_state, path_xy, lam):
+            # One lane's refined step with its own lambda (refine closes over the weights, so the
+            # per-lane lambda needs a vmap over lanes around it).
+            w = base_w._replace(lambda_mpc=lam.astype(jnp.float32))
+            act = refine(lambda obs, c: (u_rl, c), ncfg, w)
+            u_exec, carry, info = act(jnp.zeros((1,)), RefineCarry((), warm), tip_state, path_xy)
+            return u_exec, carry.warm, info
+
+        v_refine = jax.vmap(refine_one)
+
+    def program(params, lanes: Lanes):
+        st = v_reset(lanes.reset_key)
+        lstm = networks.initial_carry((B,))
+        warm = init_carry((), ncfg, (B,), jnp.float32).warm if ncfg is not None else ()
+        z = jnp.zeros((B,), jnp.float32)
+        acc = {
+            "return": z, "length": jnp.zeros((B,), jnp.int32), "intervention_norm_sum": z,
+            "intervention_v_sum": z, "intervention_omega_sum": z, "nmpc_d_violation_max_mm": z,
+            "clearance_min_mm": clearance(st.info), "near_wall_steps": jnp.zeros((B,), jnp.int32),
+            **{m: jnp.zeros((B,), jnp.float32) for m in metric_names},
+        }
+
+        def step(carry, t):
+            st, lstm, warm, active, acc = carry
+            lstm, a = policy_action(params, lstm, st.obs, lanes.policy_key, lanes.stochastic, t)
+            a_exec = a
+            interv = jnp.zeros((B,)), jnp.zeros((B,)), jnp.zeros((B,)), jnp.zeros((B,))
+            if ncfg is not None:
+                u_rl = a * limits
+                u_exec, warm, info = v_refine(u_rl, warm, st.info["tip_state"], st.info["path_xy"], lanes.lambda_mpc)
+                on = lanes.refine
+                a_exec = jnp.where(on[:, None], jnp.clip(u_exec / limits, -1.0, 1.0), a)
+                interv = (jnp.where(on, info.intervention_norm, 0.0), jnp.where(on, info.intervention[:, 0], 0.0),
+                          jnp.where(on, info.intervention[:, 1], 0.0), jnp.where(on, info.d_violation_mm, 0.0))
+            ns = v_step(st, a_exec)
+            done = ns.done > 0.5
+            ending = active & done
+            f = active.astype(jnp.float32)
+            cl = clearance(ns.info)
+            acc = {
+                "return": acc["return"] + f * ns.reward,
+                "length": jnp.where(active, t + 1, acc["length"]),
+                "intervention_norm_sum": acc["intervention_norm_sum"] + f * interv[0],
+                "intervention_v_sum": acc["intervention_v_sum"] + f * interv[1],
+                "intervention_omega_sum": acc["intervention_omega_sum"] + f * interv[2],
+                "nmpc_d_violation_max_mm": jnp.maximum(acc["nmpc_d_violation_max_mm"], f * interv[3]),
+                "clearance_min_mm": jnp.where(active, jnp.minimum(acc["clearance_min_mm"], cl), acc["clearance_min_mm"]),
+                "near_wall_steps": acc["near_wall_steps"] + (active & (cl < d_min)).astype(jnp.int32),
+                **{m: jnp.where(ending, ns.metrics[m], acc[m]) for m in metric_names},
+            }
+            # Finished episodes stay frozen (their last state keeps being reported).
+            def keep(new, old):
+                c = jnp.reshape(active, active.shape + (1,) * (new.ndim - 1))
+                return jnp.where(c, new, old)
+
+            st = jax.tree.map(keep, ns, st)
+            out = (st.info["tip_mm"], st.info["tip_state"][:, :2]) if record else ()
+            return (st, lstm, warm, active & ~done, acc), out
+
+        init = (st, lstm, warm, jnp.ones((B,), bool), acc)
+        (st_end, _, _, active, acc), traj = jax.lax.scan(step, init, jnp.arange(max_steps))
+        n = jnp.maximum(acc["length"], 1).astype(jnp.float32)
+        out = {m: acc[m] for m in metric_names}
+        out.update({
+            "return_accumulated": acc["return"], "length": acc["length"], "target": st_end.info["target"],
+            "anatomy": st_end.info["anatomy"], "unfinished": active,
+            "intervention_norm_mean": acc["intervention_norm_sum"] / n,
+            "intervention_v_mm_s_mean": acc["intervention_v_sum"] / n,
+            "intervention_omega_rad_s_mean": acc["intervention_omega_sum"] / n,
+            "nmpc_d_violation_max_mm": acc["nmpc_d_violation_max_mm"],
+            "clearance_min_mm": acc["clearance_min_mm"], "near_wall_steps": acc["near_wall_steps"],
+        })
+        if record:
+            tip0, xy0 = st.info["tip_mm"][None], st.info["tip_state"][None, :, :2]
+            out["tip_mm"] = jnp.swapaxes(jnp.concatenate([tip0, traj[0]]), 0, 1)
+            out["tip_xy"] = jnp.swapaxes(jnp.concatenate([xy0, traj[1]]), 0, 1)
+            out["traj_len"] = acc["length"] + 1
+        return out
+
+    return program
+
+
+def make_evaluator(env, spec: PolicySpec, nmpc_config: Optional[nmpc.NMPCConfig] = None, *, block: int = 64,
+                   max_steps: Optional[int] = None, record: bool = False) -> Evaluator:
+    """An `Evaluator` (compiled on its first `run`); max_steps defaults to the env's step limit."""
+    steps = int(env.config.max_steps if max_steps is None else max_steps)
+    return Evaluator(env, spec, nmpc_config, int(block), steps, bool(record))
+
+
+# ----------------------------------------------------------------------------- summaries
+def summarize(res: dict, idx=None) -> dict:
+    """Table numbers of one method: success (k/n), steps of successes, path ratio, return, safety."""
+    from endojax import metrics as M
+
+    sel = (lambda a: np.asarray(a)) if idx is None else (lambda a: np.asarray(a)[idx])
+    success = sel(res["success"])
+    out = {"success": M.success_rate(success),
+           "steps_success": M.mean_std(M.steps_of_successes(sel(res["steps"]), success)),
+           "steps_all": M.mean_std(sel(res["steps"])),
+           "path_ratio": M.mean_std(sel(res["path_ratio"])),
+           "return": M.mean_std(sel(res["return"])),
+           "failure_rate": float(np.mean(sel(res["failure"]))) if success.size else float("nan"),
+           "boundary_violation_rate": float(np.mean(sel(res["boundary_violation"]))) if success.size else float("nan"),
+           "near_wall_step_fraction": float(np.sum(sel(res["near_wall_steps"])) / max(np.sum(sel(res["length"])), 1)),
+           "clearance_min_mm": M.mean_std(sel(res["clearance_min_mm"])),
+           "wall_force_mean_un": M.mean_std(sel(res["wall_force_mean_un"])),
+           "wall_force_max_un": M.mean_std(sel(res["wall_force_max_un"])),
+           "intervention_norm": M.mean_std(sel(res["intervention_norm_mean"])),
+           "intervention_v_mm_s": M.mean_std(sel(res["intervention_v_mm_s_mean"])),
+           "intervention_omega_rad_s": M.mean_std(sel(res["intervention_omega_rad_s_mean"])),
+           "nmpc_d_violation_max_mm": float(np.max(sel(res["nmpc_d_violation_max_mm"]), initial=0.0)),
+           "unfinished": int(np.sum(sel(res["unfinished"])))}
+    return out
+
+
+# ----------------------------------------------------------------------------- plumbing
+def train_with_budget(env, config, run_dir: str | Path, *, budget_s: Optional[float] = None,
+                      env_name: Optional[str] = None, progress: bool = False, trainer_eval: bool = True) -> dict:
+    """Train into `run_dir`, resuming from its latest checkpoint, for at most `budget_s` s in this call.
+
+    Stops at `config.total_env_steps` or once this call's wall clock (compile included) passes
+    `budget_s` (checked after each chunk; the final evaluation and checkpoint come after).
+    trainer_eval=True runs `endojax.agents.train.train` (metrics.jsonl, TensorBoard, its own
+    evaluation and summary.json); False runs only the trainer's jitted chunks and its checkpoints
+    (same format, `--resume`-compatible), which saves compiling the trainer's two evaluation
+    programs: the quick CPU runs use it, the experiments evaluate with their own rollouts anyway.
+    Returns {"finished", "env_steps", "checkpoint", "wall_clock_s" (this call), "summary"}.
+    A run that already reached its total is not touched.
+    """
+    from endojax.agents import checkpoint as ckpt
+    from endojax.agents.train import train
+
+    run_dir = Path(run_dir)
+    total = int(config.total_env_steps)
+    latest = ckpt.latest_checkpoint(run_dir)
+    offset = 0.0
+    if latest is not None:
+        manifest = ckpt.read_manifest(latest)
+        if int(manifest["env_steps"]) >= total:
+            summary = json.loads((run_dir / "summary.json").read_text()) if (run_dir / "summary.json").exists() else None
+            return {"finished": True, "env_steps": int(manifest["env_steps"]), "checkpoint": str(latest),
+                    "wall_clock_s": 0.0, "summary": summary}
+        offset = float(manifest.get("wall_clock_s", 0.0))
+    t0 = time.perf_counter()
+    if not trainer_eval:
+        return _train_chunks(env, config, run_dir, latest, offset, budget_s, env_name, t0)
+    # train()'s max_wall_clock_s counts the run's whole wall clock, summed over resumptions.
+    res = train(env, config, run_dir, resume=latest is not None, progress=progress, env_name=env_name,
+                max_wall_clock_s=None if budget_s is None else offset + budget_s)
+    latest = ckpt.latest_checkpoint(run_dir)
+    steps = int(res.summary["env_steps"])
+    return {"finished": steps >= total, "env_steps": steps, "checkpoint": str(latest),
+            "wall_clock_s": time.perf_counter() - t0, "summary": res.summary}
+
+
+def _train_chunks(env, config, run_dir: Path, latest, offset: float, budget_s, env_name, t0) -> dict:
+    """The trainer's chunks and checkpoints without its evaluations (see train_with_budget)."""
+    from endojax.agents import checkpoint as ckpt
+    from endojax.agents.train import describe_env, make_train
+
+    trainer = make_train(env, config)
+    env_info = describe_env(env, env_name)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if latest is not None:
+        template = trainer.init(jax.random.PRNGKey(config.seed))
+        state, _ = ckpt.restore_checkpoint(latest, template, config=config, env_info=env_info)
+        state = trainer.place(state)
+    else:
+        state = trainer.init(jax.random.PRNGKey(config.seed))
+    total = int(config.total_env_steps)
+    while int(state.env_steps) < total:
+        state, _ = trainer.chunk(state)
+        if budget_s is not None and time.perf_counter() - t0 >= budget_s:
+            break
+    wall = offset + time.perf_counter() - t0
+    path = ckpt.save_checkpoint(run_dir, state, config=config, env_info=env_info,
+                                include_replay=config.checkpoint_replay, keep=config.keep_checkpoints,
+                                wall_clock_s=wall)
+    steps = int(state.env_steps)
+    return {"finished": steps >= total, "env_steps": steps, "checkpoint": str(path),
+            "wall_clock_s": time.perf_counter() - t0, "summary": None}
+
+
+def results_dir(out: Optional[str | Path], experiment: str) -> Path:
+    """`out` if given, else results/<experiment>/<UTC timestamp>/ (created)."""
+    path = Path(out) if out else Path("results") / experiment / time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def hardware() -> dict:
+    from endojax.agents.train import hardware_description
+
+    return hardware_description()
+
+
+def to_jsonable(x):
+    """numpy scalars/arrays -> Python floats/lists (nan stays nan; json writes NaN)."""
+    if isinstance(x, dict):
+        return {str(k): to_jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [to_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return to_jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        return float(x)
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.bool_,)):
+        return bool(x)
+    return x
+
+
+def enable_compilation_cache(path: Optional[str] = ".jax_cache") -> None:
+    """Persistent XLA cache (MJX programs take minutes to compile on CPU); None or "" leaves it off."""
+    if path and jax.config.jax_compilation_cache_dir is None:
+        jax.config.update("jax_compilation_cache_dir", str(path))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+# ----------------------------------------------------------------------------- experiment presets
+TARGETS = ("bct", "lcca", "lsa")  # brachiocephalic, left common carotid, left subclavian
+HELD_OUT_SEED = 2026  # generated arches for the generalisation row (training uses only the default arch)
+
+
+# Mild domain randomisation, in training and evaluation alike: without it a deterministic policy
+# on the deterministic simulation repeats one episode 50 times from identical reset states (the
+# env has no start randomisation), so mean +- std over "50 episodes" would be one episode. With it
+# the episodes differ by wire stiffness, wall friction and actuator noise (from the reset key).
+EVAL_RANDOMISATION = (("stiffness_scale_range", (0.8, 1.2)), ("friction_range", (0.05, 0.15)),
+                      ("action_noise_std", 0.05))
+# NMPC distance-to-centreline bound used by the experiments [mm]. NMPCConfig's 2 mm default is
+# infeasible from the env's start state: the J-tip lies 10.9 mm from the projected centreline at
+# reset (default arch, all three targets), so the refined wire never advanced (quick run: path
+# ratio ~0 at every lambda). 12 mm admits the start and stays within the aortic lumen (radius
+# 11-16 mm); it does not bound the tip inside the 3-6 mm branches (a per-point, radius-aware
+# bound would; see docs/experiments.md).
+D_MAX_MM = 12.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentPreset:
+    """Sizes shared by the three experiment scripts (so that quick runs share compiled programs).
+
+    env_kw: make_env keywords (wire and task) on top of targets=TARGETS; train: the SAC
+    TrainConfig (DDPG: the same with algorithm="ddpg"); episodes: evaluation episodes per row;
+    rollouts: stochastic rollouts of the trajectory study; block: lanes per compiled rollout call;
+    lambdas: the ablation grid; lambda_selected: the weight of "ours"; nmpc_kw: NMPCConfig
+    overrides; held_out_arches: generated arches of the generalisation row; trainer_eval: see
+    train_with_budget; budget_s: default time box of one training command [s].
+    """
+
+    name: str
+    env_kw: tuple
+    train: Any
+    episodes: int
+    rollouts: int
+    block: int
+    lambdas: tuple
+    lambda_selected: float
+    nmpc_kw: tuple
+    held_out_arches: int
+    trainer_eval: bool
+    budget_s: Optional[float]
+
+    def train_config(self, algorithm: str):
+        return self.train if algorithm == "sac" else self.train.replace(algorithm="ddpg")
+
+
+def _presets() -> dict:
+    from endojax.agents.train import train_preset
+
+    quick = ExperimentPreset(
+        name="quick",
+        # 7-segment wire and 16-step episodes: the MJX programs compile in about a minute on CPU.
+        env_kw=(("max_steps", 16), ("n_body", 4), ("n_tip", 3)) + EVAL_RANDOMISATION,
+        train=train_preset("cpu-toy", num_envs=4, unroll_length=8, episode_length=16, replay_capacity_episodes=20,
+                           learning_starts_env_steps=64, random_actions_env_steps=64, total_env_steps=256,
+                           unrolls_per_chunk=2, eval_every_chunks=0, eval_episodes=4, checkpoint_every_chunks=0,
+                           update_to_data=1 / 8),
+        episodes=3, rollouts=8, block=16, lambdas=(0.0, 0.1, 0.5, 1.0), lambda_selected=0.1,
+        nmpc_kw=(("horizon", 10), ("outer_iterations", 3), ("inner_iterations", 20), ("homotopy_rounds", 1),
+                 ("homotopy_iterations", 20), ("d_max_mm", D_MAX_MM)),
+        held_out_arches=2, trainer_eval=False, budget_s=None,
+    )
+    full = ExperimentPreset(
+        name="full",
+        # The default (20-segment) wire and the gpu-arch preset's episode limit and learning settings.
+        env_kw=(("max_steps", 200),) + EVAL_RANDOMISATION,
+        train=train_preset("gpu", episode_length=200, replay_capacity_episodes=20_000, total_env_steps=4_000_000,
+                           update_to_data=1 / 256, init_alpha=0.1, learning_rate=1e-3, eval_episodes=50,
+                           checkpoint_every_chunks=8),
+        episodes=50, rollouts=20, block=600, lambdas=tuple(round(0.1 * i, 1) for i in range(11)),
+        lambda_selected=0.1, nmpc_kw=(("d_max_mm", D_MAX_MM),), held_out_arches=16, trainer_eval=True, budget_s=480.0,
+    )
+    return {"quick": quick, "full": full}
+
+
+def experiment_preset(quick: bool) -> ExperimentPreset:
+    return _presets()["quick" if quick else "full"]
+
+
+def experiment_env(preset: ExperimentPreset, tree=None):
+    """The experiments' env: `tree` (default: the shipped default arch) with the three targets."""
+    from endojax.anatomy.arch import default_arch
+    from endojax.env.navigation import make_env
+
+    return make_env(default_arch() if tree is None else tree, targets=TARGETS, **dict(preset.env_kw))
+
+
+def held_out_bank(preset: ExperimentPreset):
+    """A bank of generated arches (types I, II, IV cycled) never used in training."""
+    from endojax.anatomy.arch import ArchConfig, make_bank, random_configs
+
+    configs = random_configs(preset.held_out_arches, seed=HELD_OUT_SEED)
+    assert ArchConfig() not in configs, "the default (training) arch must not be in the held-out bank"
+    return make_bank(configs), configs
+
+
+def add_common_args(ap) -> None:
+    """CLI arguments every experiment script takes."""
+    ap.add_argument("--quick", action="store_true", help="tiny CPU-sized run (CI, a few minutes)")
+    ap.add_argument("--out", default=None, help="results folder (default results/<experiment>/<UTC time>/)")
+    ap.add_argument("--run-root", default=None,
+                    help="training runs folder shared by the experiments (default runs/experiments/<quick|full>); "
+                         "<run-root>/sac and <run-root>/ddpg are trained there or resumed")
+    ap.add_argument("--checkpoint", "--policy", dest="checkpoint", default=None,
+                    help="SAC policy to evaluate: policy folder, checkpoint or run folder (skips training)")
+    ap.add_argument("--budget-s", type=float, default=None,
+                    help="time box of the training in this command [s] (full default 480; re-run to resume)")
+    ap.add_argument("--train-only", action="store_true", help="train / resume the policies, then stop")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the evaluation reset and policy keys")
+    ap.add_argument("--episodes", type=int, default=None, help="evaluation episodes per row (default: preset)")
+    ap.add_argument("--no-cache", action="store_true", help="no persistent compilation cache (.jax_cache)")
+
+
+def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoint: Optional[str] = None):
+    """(LoadedPolicy or None if its training is unfinished, provenance dict).
+
+    With `checkpoint` the policy is loaded; otherwise <run-root>/<algorithm> is trained or resumed
+    (time-boxed by --budget-s) and loaded once it has reached its total env steps.
+    """
+    if checkpoint:
+        pol = load_policy_params(checkpoint)
+        return pol, {"source": str(checkpoint), "policy_folder": str(pol.folder), "trained_here": False}
+    root = Path(args.run_root or f"runs/experiments/{preset.name}")
+    run_dir = root / algorithm
+    budget = args.budget_s if args.budget_s is not None else preset.budget_s
+    t = train_with_budget(env, preset.train_config(algorithm), run_dir, budget_s=budget,
+                          env_name=f"NavigationEnv(default arch, {'/'.join(TARGETS)}, {preset.name})",
+                          trainer_eval=preset.trainer_eval)
+    info = {"source": str(run_dir), "checkpoint": t["checkpoint"], "env_steps": t["env_steps"],
+            "finished": t["finished"], "train_wall_clock_s_this_call": t["wall_clock_s"], "trained_here": True}
+    print(f"[{algorithm}] {run_dir}: {t['env_steps']} env steps, "
+          f"{'finished' if t['finished'] else 'NOT finished'} ({t['wall_clock_s']:.0f} s this call)", flush=True)
+    if not t["finished"]:
+        return None, info
+    pol = load_policy_params(t["checkpoint"], export_dir=run_dir / "policy")
+    info["policy_folder"] = str(pol.folder)
+    return pol, info
+
+
+def setup(args):
+    """(preset, env) for a parsed command line; turns on the persistent compilation cache."""
+    if not args.no_cache:
+        enable_compilation_cache(".jax_cache")
+    preset = experiment_preset(args.quick)
+    return preset, experiment_env(preset)
+
+
+def write_json(path: Path, obj) -> None:
+    path.write_text(json.dumps(to_jsonable(obj), indent=2))
+
+
+def fmt_ms(d: dict, digits: int = 3) -> str:
+    """'mean +- std' of a mean_std dict ('-' when empty)."""
+    if not d or d.get("n", 0) == 0 or not np.isfinite(d["mean"]):
+        return "-"
+    return f"{d['mean']:.{digits}f} +- {d['std']:.{digits}f}"

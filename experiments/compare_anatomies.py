@@ -1,0 +1,237 @@
+"""Comparison across targets: SAC, DDPG and SAC + NMPC refinement (ours), plus held-out arches.
+
+    python experiments/compare_anatomies.py --quick
+    python experiments/compare_anatomies.py --train-only --algo sac  --budget-s 480   # full: repeat until finished
+    python experiments/compare_anatomies.py --train-only --algo ddpg --budget-s 480
+    python experiments/compare_anatomies.py --out results/compare_anatomies/full
+
+Training: one SAC+LSTM and one DDPG+LSTM policy, identical settings and budgets
+(`endojax.evaluation.experiment_preset`), each on the default arch with the target drawn per
+episode from brachiocephalic (BCT), left common carotid (LCCA) and left subclavian (LSA); the
+target's image position is in the observation. (The paper does not say whether it trained one
+policy per target; one policy for the three keeps the GPU budget. A per-target grid is left open.)
+"Ours" is the SAC policy refined by the NMPC at lambda = 0.1, the decoupled design: the policy
+is not retrained with the refinement.
+
+Evaluation: per target, the same episodes (reset keys) for every method, deterministic policies,
+50 episodes (quick: 3). Table as in the paper: success k/n, steps of successful episodes
+mean +- std, path ratio mean +- std, reward (episode return) mean +- std; aggregated success rate,
+relative step reduction of ours against each baseline and Welch's t-test p-values on the steps of
+successful episodes (scipy). Generalisation row: the same policies on generated arches of seeds
+never used in training (types I, II, IV), episodes spread over the three targets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+from endojax import evaluation as E
+from endojax import metrics as M
+
+EXPERIMENT = "compare_anatomies"
+# Table "Comparison of performance evaluations ... across multiple anatomical geometries".
+PUBLISHED = {
+    "bct": {"SAC": {"success": (46, 50), "steps": (85.89, 18.23), "path_ratio": (0.957, 0.075), "reward": (2.198, 0.195)},
+            "DDPG": {"success": (43, 50), "steps": (88.51, 9.89), "path_ratio": (0.978, 0.032), "reward": (2.205, 0.186)},
+            "Ours": {"success": (49, 50), "steps": (71.55, 10.14), "path_ratio": (0.984, 0.008), "reward": (2.215, 0.056)}},
+    "lcca": {"SAC": {"success": (47, 50), "steps": (94.24, 14.65), "path_ratio": (0.965, 0.069), "reward": (2.123, 0.165)},
+             "DDPG": {"success": (46, 50), "steps": (118.24, 25.62), "path_ratio": (0.959, 0.019), "reward": (2.105, 0.086)},
+             "Ours": {"success": (48, 50), "steps": (71.74, 3.62), "path_ratio": (0.981, 0.016), "reward": (2.142, 0.074)}},
+    "lsa": {"SAC": {"success": (45, 50), "steps": (98.75, 8.21), "path_ratio": (0.982, 0.007), "reward": (2.038, 0.112)},
+            "DDPG": {"success": (42, 50), "steps": (128.74, 13.21), "path_ratio": (0.985, 0.023), "reward": (2.045, 0.074)},
+            "Ours": {"success": (49, 50), "steps": (70.92, 5.18), "path_ratio": (0.986, 0.005), "reward": (2.221, 0.064)}},
+    "headline": {"ours_success_above": 0.96, "step_reduction": 0.293, "welch_p_below": 0.003},
+}
+METHODS = ("SAC", "DDPG", "Ours")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    E.add_common_args(ap)
+    ap.add_argument("--checkpoint-ddpg", default=None, help="DDPG policy (folder, checkpoint or run); skips training")
+    ap.add_argument("--algo", choices=("sac", "ddpg", "both"), default="both", help="with --train-only: which to train")
+    ap.add_argument("--lambda", dest="lam", type=float, default=None, help="refinement weight of ours (default 0.1)")
+    ap.add_argument("--skip-generalisation", action="store_true", help="no held-out arches row")
+    args = ap.parse_args(argv)
+    t_start = time.perf_counter()
+    preset, env = E.setup(args)
+    want = ("sac", "ddpg") if args.algo == "both" or not args.train_only else (args.algo,)
+    pols, prov = {}, {}
+    for algo in want:
+        ck = args.checkpoint if algo == "sac" else args.checkpoint_ddpg
+        pols[algo], prov[algo] = E.provide_policy(algo, args, preset, env, ck)
+    if args.train_only or any(p is None for p in pols.values()):
+        if any(p is None for p in pols.values()):
+            print("training not finished: run the same command again to resume")
+        return prov
+    out = E.results_dir(args.out, EXPERIMENT)
+    n_ep = args.episodes or preset.episodes
+    lam = preset.lambda_selected if args.lam is None else args.lam
+    ncfg = E.nmpc_config_for_env(env, **dict(preset.nmpc_kw))
+    keys = {t: E.keys_for_target(env, t, n_ep, args.seed) for t in E.TARGETS}
+
+    evaluators = []
+
+    def evaluate(env_, keys_by_target):
+        """{method: {target: per-episode dict}} on env_."""
+        allkeys = np.concatenate([keys_by_target[t] for t in E.TARGETS])
+        ev_sac = E.make_evaluator(env_, pols["sac"].spec, ncfg, block=preset.block)
+        ev_ddpg = E.make_evaluator(env_, pols["ddpg"].spec, None, block=preset.block)
+        evaluators.extend([ev_sac, ev_ddpg])
+        lanes = E.concat_lanes(E.make_lanes(allkeys, refine_on=False), E.make_lanes(allkeys, refine_on=True, lambda_mpc=lam))
+        r_sac = ev_sac.run(pols["sac"].params, lanes)
+        r_ddpg = ev_ddpg.run(pols["ddpg"].params, E.make_lanes(allkeys))
+        m = len(allkeys)
+        split = {"SAC": (r_sac, 0), "Ours": (r_sac, m), "DDPG": (r_ddpg, 0)}
+        per = {}
+        for name, (r, off) in split.items():
+            per[name] = {}
+            for j, t in enumerate(E.TARGETS):
+                sl = slice(off + j * n_ep, off + (j + 1) * n_ep)
+                per[name][t] = {k: np.asarray(v)[sl] for k, v in r.items()}
+        return per
+
+    per = evaluate(env, keys)
+    table = {t: {name: E.summarize(per[name][t]) for name in METHODS} for t in E.TARGETS}
+    agg = _aggregate(per)
+    general = None
+    if not args.skip_generalisation:
+        bank, configs = E.held_out_bank(preset)
+        env_bank = E.experiment_env(preset, bank)
+        keys_bank = {t: E.keys_for_target(env_bank, t, n_ep, args.seed + 7) for t in E.TARGETS}
+        per_bank = evaluate(env_bank, keys_bank)
+        general = {"arches": [c.__dict__ for c in configs], "seed": E.HELD_OUT_SEED,
+                   "per_target": {t: {name: E.summarize(per_bank[name][t]) for name in METHODS} for t in E.TARGETS},
+                   **_aggregate(per_bank)}
+    result = {
+        "experiment": EXPERIMENT, "mode": preset.name, "episodes_per_target": n_ep, "seed": args.seed,
+        "lambda_mpc": lam, "deterministic_policies": True, "targets": E.TARGETS, "table": table, "aggregate": agg,
+        "generalisation": general,
+        "per_episode": {name: {t: {k: v.tolist() for k, v in per[name][t].items()} for t in E.TARGETS} for name in METHODS},
+        "policies": prov, "nmpc_config": ncfg.__dict__, "env": {"kw": dict(preset.env_kw), "targets": E.TARGETS},
+        "hardware": E.hardware(), "compile_plus_first_block_s": [e.compile_s for e in evaluators],
+        "rollout_s": [e.run_s for e in evaluators], "wall_clock_s": time.perf_counter() - t_start,
+        "published": PUBLISHED, "command": sys.argv,
+    }
+    E.write_json(out / "results.json", result)
+    (out / "results.md").write_text(_markdown(result))
+    _figure(out / "comparison.png", table)
+    print(f"results in {out}")
+    return result
+
+
+def _aggregate(per: dict) -> dict:
+    """Success over all targets, step reduction of ours and Welch tests (steps of successes, pooled)."""
+    out = {"success": {}, "steps_success": {}, "step_reduction_vs": {}, "welch_steps_vs": {},
+           "welch_steps_vs_per_target": {}}
+    steps = {}
+    for name in METHODS:
+        s = np.concatenate([per[name][t]["success"] for t in E.TARGETS])
+        st = np.concatenate([per[name][t]["steps"] for t in E.TARGETS])
+        out["success"][name] = M.success_rate(s)
+        steps[name] = M.steps_of_successes(st, s)
+        out["steps_success"][name] = M.mean_std(steps[name])
+    for base in ("SAC", "DDPG"):
+        out["step_reduction_vs"][base] = M.relative_reduction(out["steps_success"]["Ours"]["mean"],
+                                                              out["steps_success"][base]["mean"])
+        out["welch_steps_vs"][base] = M.welch_t_test(steps["Ours"], steps[base])
+        out["welch_steps_vs_per_target"][base] = {
+            t: M.welch_t_test(M.steps_of_successes(per["Ours"][t]["steps"], per["Ours"][t]["success"]),
+                              M.steps_of_successes(per[base][t]["steps"], per[base][t]["success"]))
+            for t in E.TARGETS}
+    return out
+
+
+def _figure(path, table):
+    from endojax import figures  # noqa: F401  (Agg backend)
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.5))
+    x = np.arange(len(E.TARGETS))
+    for k, name in enumerate(METHODS):
+        sr = [table[t][name]["success"]["rate"] for t in E.TARGETS]
+        st = [table[t][name]["steps_success"]["mean"] for t in E.TARGETS]
+        sd = [table[t][name]["steps_success"]["std"] for t in E.TARGETS]
+        pr = [table[t][name]["path_ratio"]["mean"] for t in E.TARGETS]
+        axes[0].bar(x + 0.27 * (k - 1), sr, 0.27, label=name)
+        axes[1].bar(x + 0.27 * (k - 1), np.nan_to_num(st), 0.27, yerr=np.nan_to_num(sd), label=name)
+        axes[2].bar(x + 0.27 * (k - 1), pr, 0.27, label=name)
+    for ax, title in zip(axes, ("success rate", "steps (successes)", "path ratio")):
+        ax.set_xticks(x, [t.upper() for t in E.TARGETS])
+        ax.set_title(title)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _row(table, metric, fmt):
+    return [fmt(table[t][name][metric], t, name) for t in E.TARGETS for name in METHODS]
+
+
+def _markdown(r: dict) -> str:
+    hw, n = r["hardware"], r["episodes_per_target"]
+    head = "| metric | " + " | ".join(f"{t.upper()} {m}" for t in E.TARGETS for m in METHODS) + " |"
+    sep = "|---|" + "---|" * (3 * len(METHODS))
+
+    def table_lines(table):
+        return [
+            head, sep,
+            "| success | " + " | ".join(_row(table, "success", lambda s, t, m: f"{100 * s['rate']:.0f}% ({s['k']}/{s['n']})")) + " |",
+            "| steps | " + " | ".join(_row(table, "steps_success", lambda s, t, m: E.fmt_ms(s, 2))) + " |",
+            "| path ratio | " + " | ".join(_row(table, "path_ratio", lambda s, t, m: E.fmt_ms(s, 3))) + " |",
+            "| reward | " + " | ".join(_row(table, "return", lambda s, t, m: E.fmt_ms(s, 3))) + " |",
+            "| boundary viol. | " + " | ".join(_row(table, "boundary_violation_rate", lambda s, t, m: f"{100 * s:.0f}%")) + " |",
+            "| wall force mean (uN) | " + " | ".join(_row(table, "wall_force_mean_un", lambda s, t, m: f"{s['mean']:.0f}")) + " |",
+        ]
+
+    def agg_lines(a):
+        lines = ["| method | success (all targets) | steps (successes) |", "|---|---|---|"]
+        for m in METHODS:
+            s = a["success"][m]
+            lines.append(f"| {m} | {100 * s['rate']:.1f}% ({s['k']}/{s['n']}) | {E.fmt_ms(a['steps_success'][m], 2)} |")
+        lines.append("")
+        for base in ("SAC", "DDPG"):
+            w = a["welch_steps_vs"][base]
+            lines.append(f"- ours vs {base}: {100 * a['step_reduction_vs'][base]:.1f}% fewer steps "
+                         f"(Welch t = {w['t']:.2f}, df = {w['df']:.1f}, p = {w['p']:.3g}; n = {w['n_a']} vs {w['n_b']})")
+        return lines
+
+    lines = [f"# Comparison across targets ({r['mode']})", "",
+             f"Default arch, {n} episodes per target and method from identical reset keys (seed {r['seed']}), "
+             f"deterministic policies; ours = SAC + NMPC at lambda = {r['lambda_mpc']}. Hardware: {hw['device']} "
+             f"({hw['cpu']}, {hw['cpu_count']} cores), jax {hw['jax']}; wall clock {r['wall_clock_s']:.0f} s. "
+             f"Policies: SAC `{r['policies']['sac']['source']}`, DDPG `{r['policies']['ddpg']['source']}`.", ""]
+    lines += table_lines(r["table"]) + ["", "Aggregated:", ""] + agg_lines(r["aggregate"])
+    if r["generalisation"] is not None:
+        g = r["generalisation"]
+        lines += ["", f"## Generalisation: {len(g['arches'])} held-out generated arches (seed {g['seed']})", ""]
+        lines += table_lines(g["per_target"]) + [""] + agg_lines(g)
+    p = r["published"]
+    lines += ["", "## Published (the method's paper, per-anatomy table, 50 episodes each)", "", head, sep,
+              "| success | " + " | ".join(f"{100 * p[t][m]['success'][0] / p[t][m]['success'][1]:.0f}% "
+                                          f"({p[t][m]['success'][0]}/{p[t][m]['success'][1]})"
+                                          for t in E.TARGETS for m in METHODS) + " |"]
+    for key, label, d in (("steps", "steps", 2), ("path_ratio", "path ratio", 3), ("reward", "reward", 3)):
+        lines.append(f"| {label} | " + " | ".join(f"{p[t][m][key][0]:.{d}f} +- {p[t][m][key][1]:.{d}f}"
+                                                  for t in E.TARGETS for m in METHODS) + " |")
+    a = r["aggregate"]
+    ours = a["success"]["Ours"]["rate"]
+    red = a["step_reduction_vs"]["SAC"]
+    lines += ["", f"Published headline: ours above 96% success aggregated, 29.3% fewer steps than the RL baselines, "
+                  f"Welch p < 0.003. Here: {100 * ours:.1f}% success ("
+                  + ("meets" if ours > 0.96 else "misses") + " > 96%), "
+                  + (f"{100 * red:.1f}% fewer steps than SAC" if np.isfinite(red) else "no step comparison (too few successes)")
+                  + "."]
+    if r["mode"] == "quick":
+        lines += ["", "**Quick mode**: tiny policies, 16-step episodes, reduced NMPC: a pipeline test, not a result."]
+    lines += ["", "![comparison](comparison.png)"]
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,135 @@
+"""endojax.evaluation: the batched jitted rollout against a step-by-step reference, lanes, padding.
+
+Uses the quick experiment preset's env, network sizes, NMPC and block, so the compiled rollout is
+the one tests/test_experiments_quick.py runs too (shared through the persistent compilation cache).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from endojax import evaluation as E
+from endojax.agents.networks import ActorCriticNetworks
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _compile_cache(tmp_path_factory):
+    # CI runs without a persistent cache (cold start); a session-local one lets the evaluation
+    # and experiment tests share MJX compilations without reusing anything from earlier runs.
+    E.enable_compilation_cache(str(tmp_path_factory.getbasetemp() / "jax_cache"))
+
+
+@pytest.fixture(scope="module")
+def setup():
+    preset = E.experiment_preset(quick=True)
+    env = E.experiment_env(preset)
+    net = preset.train.network_config(env.observation_size, env.action_size)
+    p = ActorCriticNetworks(net).init(jax.random.PRNGKey(3))
+    d = env.observation_size
+    params = {"embedder": p["embedder"], "policy": p["policy"],
+              "obs_norm": {"mean": np.zeros(d, np.float32), "std": np.ones(d, np.float32)}}
+    spec = E.PolicySpec(net, normalize=False)
+    ncfg = E.nmpc_config_for_env(env, **dict(preset.nmpc_kw))
+    ev = E.make_evaluator(env, spec, ncfg, block=preset.block, record=True)
+    k_lcca = E.keys_for_target(env, "lcca", 2, 0)
+    k_bct = E.keys_for_target(env, "bct", 1, 0)
+    pk = np.asarray(jax.random.split(jax.random.PRNGKey(9), 3))
+    a = k_lcca[0]
+    reset = np.stack([a, a, a, a, a, a, a, k_lcca[1], k_bct[0]])
+    pkeys = np.stack([pk[0], pk[0], pk[0], pk[1], pk[0], pk[0], pk[0], pk[0], pk[0]])
+    lanes = E.make_lanes(reset, pkeys,
+                         stochastic=[False, False, True, True, True, False, False, False, False],
+                         refine_on=[False, False, False, False, False, True, True, False, False],
+                         lambda_mpc=[0, 0, 0, 0, 0, 0.1, 1.0, 0, 0])
+    res = ev.run(params, lanes)
+    return env, spec, params, ev, lanes, res, net
+
+
+def test_keys_for_target(setup):
+    env, *_ = setup
+    names = env.config.targets
+    for t in ("bct", "lsa"):
+        keys = E.keys_for_target(env, t, 5, 1)
+        assert keys.shape == (5, 2) and len({tuple(k) for k in keys}) == 5
+        idx = jax.vmap(lambda k: E._target_index_of_key(k, len(names)))(jnp.asarray(keys))
+        assert all(names[int(i)] == t for i in idx)
+    with pytest.raises(ValueError, match="not one of"):
+        E.keys_for_target(env, "rsa", 1, 0)
+
+
+def test_lanes_shapes_and_bookkeeping(setup):
+    env, _, _, ev, lanes, res, _ = setup
+    b, t = lanes.size, env.config.max_steps
+    assert res["tip_mm"].shape == (b, t + 1, 3) and res["tip_xy"].shape == (b, t + 1, 2)
+    names = env.config.targets
+    tid = {n: int(i) for n, i in zip(names, np.asarray(env.target_ids))}
+    np.testing.assert_array_equal(res["target"], [tid["lcca"]] * 8 + [tid["bct"]])
+    np.testing.assert_array_equal(res["traj_len"], res["length"] + 1)
+    assert np.all(res["length"] >= 1) and np.all(res["length"] <= t)
+    np.testing.assert_array_equal(res["steps"], res["length"])  # every episode ended (truncation at t)
+    assert not res["unfinished"].any()
+    # The return the rollout accumulates is the env's own episode return.
+    np.testing.assert_allclose(res["return_accumulated"], res["return"], rtol=1e-5, atol=1e-6)
+    # A finished episode is frozen: its last valid point repeats.
+    for i in range(b):
+        n = res["traj_len"][i]
+        np.testing.assert_array_equal(res["tip_mm"][i, n:], np.broadcast_to(res["tip_mm"][i, n - 1], (t + 1 - n, 3)))
+    assert np.all(res["near_wall_steps"] <= res["length"])
+    assert np.all(np.isfinite(res["clearance_min_mm"]))
+
+
+def test_lane_semantics(setup):
+    _, _, _, _, _, res, _ = setup
+    tip = res["tip_mm"]
+    np.testing.assert_array_equal(tip[:7, 0], np.broadcast_to(tip[0, 0], (7, 3)))  # one reset key: one start
+    np.testing.assert_array_equal(tip[0], tip[1])  # deterministic: identical
+    np.testing.assert_array_equal(tip[2], tip[4])  # same sampling key: identical
+    assert np.abs(tip[2] - tip[3]).max() > 1e-3  # other sampling key: another rollout
+    assert np.abs(tip[0] - tip[2]).max() > 1e-3  # sampling differs from the mean action
+    assert np.all(res["intervention_norm_mean"][:5] == 0.0) and np.all(res["intervention_norm_mean"][7:] == 0.0)
+    assert np.all(res["intervention_norm_mean"][5:7] > 0.0)  # refined lanes change the intent
+    assert not np.array_equal(tip[5], tip[6])  # ... differently at lambda 0.1 and 1
+
+
+def test_rollout_matches_step_by_step_reference(setup):
+    """Lane 0 (deterministic, unrefined) against a Python loop over the jitted single env step."""
+    env, spec, params, _, lanes, res, net = setup
+    networks = ActorCriticNetworks(net)
+    step = jax.jit(env.step)
+    act = jax.jit(lambda c, o: networks.embed_step(params["embedder"], c, o[None], jnp.zeros((1,))))
+    st = jax.jit(env.reset)(jnp.asarray(lanes.reset_key[0]))
+    carry = networks.initial_carry((1,))
+    tips, ret = [np.asarray(st.info["tip_mm"])], 0.0
+    for _ in range(env.config.max_steps):
+        carry, z = act(carry, st.obs)
+        a = networks.deterministic_action(params["policy"], z)[0]
+        st = step(st, a)
+        tips.append(np.asarray(st.info["tip_mm"]))
+        ret += float(st.reward)
+        if float(st.done) > 0.5:
+            break
+    n = len(tips)
+    assert res["traj_len"][0] == n
+    np.testing.assert_allclose(res["tip_mm"][0, :n], np.stack(tips), atol=1e-3)
+    assert res["return"][0] == pytest.approx(ret, abs=1e-4)
+    assert res["path_ratio"][0] == pytest.approx(float(st.metrics["path_ratio"]), abs=1e-5)
+
+
+def test_padding_gives_the_same_lanes(setup):
+    _, _, params, ev, lanes, res, _ = setup
+    sub = E.Lanes(*(f[:3] for f in lanes))
+    r3 = ev.run(params, sub)
+    assert r3["tip_mm"].shape[0] == 3
+    np.testing.assert_array_equal(r3["tip_mm"], res["tip_mm"][:3])
+    np.testing.assert_array_equal(r3["success"], res["success"][:3])
+
+
+def test_summarize(setup):
+    _, _, _, _, _, res, _ = setup
+    s = E.summarize(res, slice(0, 5))
+    assert s["success"]["n"] == 5
+    assert s["intervention_norm"]["mean"] == 0.0
+    assert 0.0 <= s["near_wall_step_fraction"] <= 1.0
+    for k in ("path_ratio", "return", "wall_force_mean_un", "clearance_min_mm"):
+        assert np.isfinite(s[k]["mean"])

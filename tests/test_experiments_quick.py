@@ -1,0 +1,111 @@
+"""The three paper experiments in --quick mode: they run and write their files with the expected
+keys and finite values.
+
+One tiny SAC and one tiny DDPG policy are trained once for the module (experiments' shared run
+root) and reused by every script; the scripts' rollouts share one compiled program per policy
+network through the persistent compilation cache (a session-local one in CI). The generalisation
+row of compare_anatomies compiles two more programs and is left out here (--skip-generalisation);
+`python experiments/compare_anatomies.py --quick` runs it.
+"""
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from endojax import evaluation as E
+
+
+def _load(name):
+    path = Path(__file__).parents[1] / "experiments" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _compile_cache(tmp_path_factory):
+    E.enable_compilation_cache(str(tmp_path_factory.getbasetemp() / "jax_cache"))
+
+
+@pytest.fixture(scope="module")
+def run_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("exp_runs")
+    prov = _load("compare_anatomies").main(["--quick", "--train-only", "--run-root", str(root)])
+    assert prov["sac"]["finished"] and prov["ddpg"]["finished"]
+    return root
+
+
+def _finite_numbers(obj, path=""):
+    """Every float in a JSON tree, with its path (NaN is allowed only where no episode qualified)."""
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            yield from _finite_numbers(v, f"{path}.{k}")
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            yield from _finite_numbers(v, f"{path}[{i}]")
+    elif isinstance(obj, float):
+        yield path, obj
+
+
+def _read(out: Path, figures):
+    for f in ("results.json", "results.md", *figures):
+        assert (out / f).exists() and (out / f).stat().st_size > 0, f
+    return json.loads((out / "results.json").read_text())
+
+
+def test_ablation_lambda_quick(run_root, tmp_path):
+    out = tmp_path / "ablation"
+    _load("ablation_lambda").main(["--quick", "--run-root", str(run_root), "--out", str(out)])
+    r = _read(out, ["lambda_heatmap.png"])
+    preset = E.experiment_preset(True)
+    assert r["lambdas"] == list(preset.lambdas)
+    assert [row["row"] for row in r["rows"]][0] == "RL only" and len(r["rows"]) == 1 + len(preset.lambdas)
+    for row in r["rows"]:
+        assert row["success"]["n"] == preset.episodes
+        for k in ("path_ratio", "return", "intervention_norm", "wall_force_mean_un", "clearance_min_mm"):
+            assert math.isfinite(row[k]["mean"]), (row["row"], k)
+        assert 0.0 <= row["boundary_violation_rate"] <= 1.0
+    assert r["rows"][0]["intervention_norm"]["mean"] == 0.0
+    assert all(row["intervention_norm"]["mean"] > 0.0 for row in r["rows"][1:])
+    assert set(r["normalised_scores"]) == {"success", "return", "steps", "path_ratio"}
+    assert "lambda=0.1" in (out / "results.md").read_text()
+
+
+def test_trajectory_consistency_quick(run_root, tmp_path):
+    out = tmp_path / "traj"
+    _load("trajectory_consistency").main(["--quick", "--run-root", str(run_root), "--out", str(out)])
+    r = _read(out, ["trajectories_3d.png", "density_xy.png", "density_xz.png"])
+    assert set(r["methods"]) == {"RL", "RL + NMPC"} and r["align"] == "arclength"
+    for m in r["methods"].values():
+        c = m["consistency"]
+        for k in ("sigma_x", "sigma_y", "sigma_z", "sigma_w_xy", "sigma_w_xz", "sigma_w_3d",
+                  "visit_sigma_x", "visit_w_xy"):
+            assert math.isfinite(c[k]) and c[k] >= 0.0, k
+        assert c["n_rollouts"] == r["rollouts"]
+    # The rollouts differ (policy sampling), so the plain policy has a spread.
+    assert r["methods"]["RL"]["consistency"]["sigma_w_3d"] > 0.0
+    assert set(r["reduction"]) >= {"sigma_x", "sigma_w_xy"}
+
+
+def test_compare_anatomies_quick(run_root, tmp_path):
+    out = tmp_path / "compare"
+    _load("compare_anatomies").main(["--quick", "--run-root", str(run_root), "--out", str(out),
+                                     "--skip-generalisation"])
+    r = _read(out, ["comparison.png"])
+    preset = E.experiment_preset(True)
+    assert set(r["table"]) == set(E.TARGETS)
+    for t in E.TARGETS:
+        assert set(r["table"][t]) == {"SAC", "DDPG", "Ours"}
+        for m, s in r["table"][t].items():
+            assert s["success"]["n"] == preset.episodes
+            assert math.isfinite(s["path_ratio"]["mean"]) and math.isfinite(s["return"]["mean"])
+    agg = r["aggregate"]
+    assert set(agg["success"]) == {"SAC", "DDPG", "Ours"}
+    assert agg["success"]["Ours"]["n"] == 3 * preset.episodes
+    assert set(agg["welch_steps_vs"]) == {"SAC", "DDPG"}
+    assert r["generalisation"] is None
+    assert "Welch" in (out / "results.md").read_text()
