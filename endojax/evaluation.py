@@ -537,11 +537,14 @@ def _presets() -> dict:
     )
     full = ExperimentPreset(
         name="full",
-        # The default (20-segment) wire and the gpu-arch preset's episode limit and learning settings.
-        env_kw=(("max_steps", 200),) + EVAL_RANDOMISATION,
-        train=train_preset("gpu", episode_length=200, replay_capacity_episodes=20_000, total_env_steps=4_000_000,
-                           update_to_data=1 / 256, init_alpha=0.1, learning_rate=1e-3, eval_episodes=50,
-                           checkpoint_every_chunks=8),
+        # One H100 for about 30 minutes in all: the 10-segment wire of the `cpu` training preset
+        # (the 20-segment default about doubles the step cost and, going by the 10-segment H200
+        # record in benchmarks/raw, compile time is already minutes at 4096 envs), 1024 envs, and
+        # the gpu-arch preset's episode limit, learning rate, temperature and replay ratio.
+        env_kw=(("max_steps", 200), ("n_body", 6), ("n_tip", 4)) + EVAL_RANDOMISATION,
+        train=train_preset("gpu", num_envs=1024, episode_length=200, replay_capacity_episodes=5_000,
+                           total_env_steps=3_000_000, update_to_data=1 / 256, init_alpha=0.1, learning_rate=1e-3,
+                           eval_episodes=50, eval_every_chunks=10, checkpoint_every_chunks=8),
         episodes=50, rollouts=20, block=600, lambdas=tuple(round(0.1 * i, 1) for i in range(11)),
         lambda_selected=0.1, nmpc_kw=(("d_max_mm", D_MAX_MM),), held_out_arches=16, trainer_eval=True, budget_s=480.0,
     )
@@ -629,3 +632,18 @@ def fmt_ms(d: dict, digits: int = 3) -> str:
     if not d or d.get("n", 0) == 0 or not np.isfinite(d["mean"]):
         return "-"
     return f"{d['mean']:.{digits}f} +- {d['std']:.{digits}f}"
+
+
+def write_training_status(args, provenance: dict) -> None:
+    """With --out: train_status.json (what was trained, how far, where; the trainer's summary)."""
+    if not args.out:
+        return
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summaries = {}
+    for algo, p in (provenance.items() if "source" not in provenance else [("sac", provenance)]):
+        src = Path(p.get("source", ""))
+        if (src / "summary.json").exists():
+            summaries[algo] = json.loads((src / "summary.json").read_text())
+    write_json(out / "train_status.json", {"policies": provenance, "trainer_summaries": summaries,
+                                            "hardware": hardware()})

@@ -45,6 +45,7 @@ def main(argv=None):
     pol, prov = E.provide_policy("sac", args, preset, env, args.checkpoint)
     if pol is None or args.train_only:
         print("training not finished: run the same command again to resume" if pol is None else "trained")
+        E.write_training_status(args, prov)
         return None if pol is None else prov
     out = E.results_dir(args.out, EXPERIMENT)
     n_ep = args.episodes or preset.episodes

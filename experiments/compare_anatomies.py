@@ -67,6 +67,7 @@ def main(argv=None):
     if args.train_only or any(p is None for p in pols.values()):
         if any(p is None for p in pols.values()):
             print("training not finished: run the same command again to resume")
+        E.write_training_status(args, prov)
         return prov
     out = E.results_dir(args.out, EXPERIMENT)
     n_ep = args.episodes or preset.episodes
@@ -197,8 +198,9 @@ def _markdown(r: dict) -> str:
         lines.append("")
         for base in ("SAC", "DDPG"):
             w = a["welch_steps_vs"][base]
-            lines.append(f"- ours vs {base}: {100 * a['step_reduction_vs'][base]:.1f}% fewer steps "
-                         f"(Welch t = {w['t']:.2f}, df = {w['df']:.1f}, p = {w['p']:.3g}; n = {w['n_a']} vs {w['n_b']})")
+            red = a["step_reduction_vs"][base]
+            lines.append(f"- ours vs {base}: " + (f"{100 * red:.1f}% fewer steps " if np.isfinite(red) else "no steps to compare ")
+                         + f"(Welch t = {w['t']:.2f}, df = {w['df']:.1f}, p = {w['p']:.3g}; n = {w['n_a']} vs {w['n_b']})")
         return lines
 
     lines = [f"# Comparison across targets ({r['mode']})", "",
