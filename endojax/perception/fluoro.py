@@ -373,18 +373,23 @@ def render_with_lumen(lumen_mm: jax.Array, wire_points_mm: jax.Array, rot: jax.A
     if lumen_mm.shape != config.shape:
         raise ValueError(f"lumen_mm has shape {lumen_mm.shape}, the config renders {config.shape}: "
                          "compute it with lumen_path_length(tree, rot, config) for this config")
-    k_tex, k_q, k_e = jax.random.split(key, 3)
+    k_tex, k_q = jax.random.split(key)
     if tissue_key is not None:
         k_tex = tissue_key
     wire_mm = wire_path_length(wire_points_mm, rot, config, wire_diameter_mm)
     intensity = _tissue(config, k_tex) * jnp.exp(-config.contrast_mu_per_mm * lumen_mm
                                                  - config.wire_mu_per_mm * wire_mm)
     intensity = _blur(intensity, config)
+    # Quantum (std sqrt(I / photons)) and electronic (noise_std) noise are independent Gaussians, so
+    # their sum is one Gaussian of the summed variance: one normal draw per pixel, not two (the
+    # random-number generator is a visible part of a batched render's cost on a GPU).
+    var = jnp.zeros(config.shape, jnp.float32)
     if config.photons_per_pixel > 0:
-        intensity = intensity + jnp.sqrt(jnp.maximum(intensity, 0.0) / config.photons_per_pixel) * \
-            jax.random.normal(k_q, config.shape)
+        var = var + jnp.maximum(intensity, 0.0) / config.photons_per_pixel
     if config.noise_std > 0:
-        intensity = intensity + config.noise_std * jax.random.normal(k_e, config.shape)
+        var = var + config.noise_std ** 2
+    if config.photons_per_pixel > 0 or config.noise_std > 0:
+        intensity = intensity + jnp.sqrt(var) * jax.random.normal(k_q, config.shape)
     frame = jnp.clip((intensity - config.window_lo) / (config.window_hi - config.window_lo), 0.0, 1.0)
     if config.gamma != 1.0:
         frame = frame ** config.gamma
