@@ -524,15 +524,16 @@ def _presets() -> dict:
 
     quick = ExperimentPreset(
         name="quick",
-        # 7-segment wire and 16-step episodes: the MJX programs compile in about a minute on CPU.
-        env_kw=(("max_steps", 16), ("n_body", 4), ("n_tip", 3)) + EVAL_RANDOMISATION,
-        train=train_preset("cpu-toy", num_envs=4, unroll_length=8, episode_length=16, replay_capacity_episodes=20,
+        # 7-segment wire and 12-step episodes: the MJX programs compile in about a minute on CPU.
+        env_kw=(("max_steps", 12), ("n_body", 4), ("n_tip", 3)) + EVAL_RANDOMISATION,
+        train=train_preset("cpu-toy", num_envs=4, unroll_length=8, episode_length=12, replay_capacity_episodes=20,
                            learning_starts_env_steps=64, random_actions_env_steps=64, total_env_steps=256,
                            unrolls_per_chunk=2, eval_every_chunks=0, eval_episodes=4, checkpoint_every_chunks=0,
                            update_to_data=1 / 8),
-        episodes=3, rollouts=8, block=16, lambdas=(0.0, 0.1, 0.5, 1.0), lambda_selected=0.1,
-        nmpc_kw=(("horizon", 10), ("outer_iterations", 3), ("inner_iterations", 20), ("homotopy_rounds", 1),
-                 ("homotopy_iterations", 20), ("d_max_mm", D_MAX_MM)),
+        # The NMPC dominates the CPU rollout time (~10 ms a solve): a short horizon and few iterations.
+        episodes=3, rollouts=6, block=16, lambdas=(0.0, 0.1, 0.5, 1.0), lambda_selected=0.1,
+        nmpc_kw=(("horizon", 8), ("outer_iterations", 2), ("inner_iterations", 10), ("homotopy_rounds", 1),
+                 ("homotopy_iterations", 10), ("d_max_mm", D_MAX_MM)),
         held_out_arches=2, trainer_eval=False, budget_s=None,
     )
     full = ExperimentPreset(

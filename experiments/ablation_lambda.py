@@ -54,7 +54,7 @@ def main(argv=None):
     rows = [("RL only", False, 0.0)] + [(f"lambda={lam:.1f}", True, lam) for lam in lambdas]
     lanes = E.concat_lanes(*[E.make_lanes(keys, refine_on=on, lambda_mpc=lam) for _, on, lam in rows])
     ncfg = E.nmpc_config_for_env(env, **dict(preset.nmpc_kw))
-    ev = E.make_evaluator(env, pol.spec, ncfg, block=preset.block)
+    ev = E.make_evaluator(env, pol.spec, ncfg, block=preset.block, record=True)
     res = ev.run(pol.params, lanes)
     table = []
     for i, (name, on, lam) in enumerate(rows):
@@ -74,7 +74,7 @@ def main(argv=None):
         "experiment": EXPERIMENT, "mode": preset.name, "target": args.target, "episodes_per_row": n_ep,
         "seed": args.seed, "deterministic_policy": True, "lambdas": lambdas, "rows": table,
         "normalised_scores": {k: v.tolist() for k, v in scores.items()},
-        "per_episode": {k: np.asarray(v).tolist() for k, v in res.items()},
+        "per_episode": {k: np.asarray(v).tolist() for k, v in res.items() if k not in ("tip_mm", "tip_xy")},
         "policy": prov, "nmpc_config": ncfg.__dict__, "env": {"kw": dict(preset.env_kw), "targets": E.TARGETS},
         "hardware": E.hardware(), "compile_plus_first_block_s": ev.compile_s, "rollout_s": ev.run_s,
         "wall_clock_s": time.perf_counter() - t_start, "published": PUBLISHED, "command": sys.argv,
@@ -145,8 +145,8 @@ def _markdown(r: dict) -> str:
     ]
     if r["mode"] == "quick":
         lines += ["", "**Quick mode**: a tiny policy trained for a few hundred steps on a 7-segment wire, "
-                      "16-step episodes and a reduced NMPC; these numbers test the pipeline and say nothing "
-                      "about the method."]
+                      f"{r['env']['kw']['max_steps']}-step episodes and a reduced NMPC; these numbers test the "
+                      "pipeline and say nothing about the method."]
     return "\n".join(lines) + "\n"
 
 

@@ -80,7 +80,7 @@ def main(argv=None):
     def evaluate(env_, keys_by_target):
         """{method: {target: per-episode dict}} on env_."""
         allkeys = np.concatenate([keys_by_target[t] for t in E.TARGETS])
-        ev_sac = E.make_evaluator(env_, pols["sac"].spec, ncfg, block=preset.block)
+        ev_sac = E.make_evaluator(env_, pols["sac"].spec, ncfg, block=preset.block, record=True)
         ev_ddpg = E.make_evaluator(env_, pols["ddpg"].spec, None, block=preset.block)
         evaluators.extend([ev_sac, ev_ddpg])
         lanes = E.concat_lanes(E.make_lanes(allkeys, refine_on=False), E.make_lanes(allkeys, refine_on=True, lambda_mpc=lam))
@@ -112,7 +112,8 @@ def main(argv=None):
         "experiment": EXPERIMENT, "mode": preset.name, "episodes_per_target": n_ep, "seed": args.seed,
         "lambda_mpc": lam, "deterministic_policies": True, "targets": E.TARGETS, "table": table, "aggregate": agg,
         "generalisation": general,
-        "per_episode": {name: {t: {k: v.tolist() for k, v in per[name][t].items()} for t in E.TARGETS} for name in METHODS},
+        "per_episode": {name: {t: {k: v.tolist() for k, v in per[name][t].items() if k not in ("tip_mm", "tip_xy")}
+                               for t in E.TARGETS} for name in METHODS},
         "policies": prov, "nmpc_config": ncfg.__dict__, "env": {"kw": dict(preset.env_kw), "targets": E.TARGETS},
         "hardware": E.hardware(), "compile_plus_first_block_s": [e.compile_s for e in evaluators],
         "rollout_s": [e.run_s for e in evaluators], "wall_clock_s": time.perf_counter() - t_start,
@@ -164,6 +165,7 @@ def _figure(path, table):
     for ax, title in zip(axes, ("success rate", "steps (successes)", "path ratio")):
         ax.set_xticks(x, [t.upper() for t in E.TARGETS])
         ax.set_title(title)
+    axes[0].set_ylim(0.0, 1.05)
     axes[0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -230,7 +232,8 @@ def _markdown(r: dict) -> str:
                   + (f"{100 * red:.1f}% fewer steps than SAC" if np.isfinite(red) else "no step comparison (too few successes)")
                   + "."]
     if r["mode"] == "quick":
-        lines += ["", "**Quick mode**: tiny policies, 16-step episodes, reduced NMPC: a pipeline test, not a result."]
+        lines += ["", f"**Quick mode**: tiny policies, {r['env']['kw']['max_steps']}-step episodes, reduced NMPC: "
+                      "a pipeline test, not a result."]
     lines += ["", "![comparison](comparison.png)"]
     return "\n".join(lines) + "\n"
 

@@ -182,7 +182,8 @@ def _markdown(r: dict) -> str:
               "", "![3D trajectories](trajectories_3d.png)", "", "![density xy](density_xy.png)", "",
               "![density xz](density_xz.png)"]
     if r["mode"] == "quick":
-        lines += ["", "**Quick mode**: tiny policy, 16-step episodes, reduced NMPC: a pipeline test, not a result."]
+        lines += ["", f"**Quick mode**: tiny policy, {r['env']['kw']['max_steps']}-step episodes, reduced NMPC: "
+                      "a pipeline test, not a result."]
     return "\n".join(lines) + "\n"
 
 

@@ -39,18 +39,6 @@ def run_root(tmp_path_factory):
     return root
 
 
-def _finite_numbers(obj, path=""):
-    """Every float in a JSON tree, with its path (NaN is allowed only where no episode qualified)."""
-    if isinstance(obj, dict):
-        for k, v in obj.items():
-            yield from _finite_numbers(v, f"{path}.{k}")
-    elif isinstance(obj, list):
-        for i, v in enumerate(obj):
-            yield from _finite_numbers(v, f"{path}[{i}]")
-    elif isinstance(obj, float):
-        yield path, obj
-
-
 def _read(out: Path, figures):
     for f in ("results.json", "results.md", *figures):
         assert (out / f).exists() and (out / f).stat().st_size > 0, f
