@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import State, Wrapper
 
-from endojax.anatomy import projection
+from endojax.anatomy import projection, vessel
 from endojax.env import navigation
 from endojax.perception import fluoro
 from endojax.perception.fluoro import FluoroConfig
@@ -64,14 +64,22 @@ class ImageObsConfig:
         p_target, u_{t-1}]); see the module docstring.
       conf_threshold: detections below this confidence are ignored by the tracking rule.
       fixed_texture: one tissue texture per episode (True) or a new one every frame.
+      lumen: what the contrast-filled lumen is rendered from. "segments": the anatomy's round-cone
+        union (its centreline tree), even when the env samples its SDF from a grid: exact for
+        generated arches, and what the tip detector is trained on. "sdf": the env's own
+        `vessel.sdf` of each anatomy (a grid if it has one): for imported meshes, whose grid is
+        the real lumen.
     """
 
     fluoro: FluoroConfig = FluoroConfig()
     tip: str = "state"
     conf_threshold: float = 0.5
     fixed_texture: bool = True
+    lumen: str = "segments"
 
     def __post_init__(self):
+        if self.lumen not in ("segments", "sdf"):
+            raise ValueError(f"ImageObsConfig.lumen must be 'segments' or 'sdf', got {self.lumen!r}")
         if self.tip not in ("state", "detector"):
             raise ValueError(f"ImageObsConfig.tip must be 'state' or 'detector', got {self.tip!r}")
         if not 0.0 <= self.conf_threshold <= 1.0:
@@ -106,10 +114,14 @@ class ImageObservationWrapper(Wrapper):
         self.detector = detector
         # The lumen is static: one path-length map per anatomy and view, computed once here.
         rot = env.rot
-        if env.banked:
-            lumens = jax.jit(lambda t: fluoro.lumen_bank(t, rot, config.fluoro))(env.tree)
+        if config.lumen == "segments":
+            tree = env.tree.replace(grid=None) if env.tree.grid is not None else env.tree
+            anatomy = (lambda i: vessel.index_tree(tree, i)) if env.banked else (lambda i: tree)
         else:
-            lumens = jax.jit(lambda t: fluoro.lumen_path_length(t, rot, config.fluoro))(env.tree)[None]
+            anatomy = env.anatomy
+        # (one anatomy after the other: memory stays at one anatomy's ray samples)
+        lumens = jax.jit(lambda: jax.lax.map(lambda i: fluoro.lumen_path_length(anatomy(i), rot, config.fluoro),
+                                             jnp.arange(env.n_anatomies)))()
         self.lumens = jax.device_get(lumens)  # (N, H, W) host array: a constant of the jitted step
 
     # ------------------------------------------------------------------ sizes

@@ -189,7 +189,7 @@ def pixel_grid_uv(config: FluoroConfig) -> jax.Array:
 def _depth_extent(tree: VesselTree, rot: jax.Array) -> tuple[jax.Array, jax.Array]:
     """(zmin, zmax) [mm]: depth range along the beam of a tree's SDF grid box (traceable)."""
     g = tree.grid
-    hi = g.origin_mm + g.spacing_mm * (jnp.asarray(g.values_mm.shape, jnp.float32) - 1.0)
+    hi = g.origin_mm + g.spacing_mm * (jnp.asarray(g.values_mm.shape[-3:], jnp.float32) - 1.0)  # (a bank's shared grid: (A, Gx, Gy, Gz))
     corners = jnp.stack([jnp.where(jnp.array(bits, bool), hi, g.origin_mm) for bits in np.ndindex(2, 2, 2)])
     d = projection.depth(corners, rot)
     return d.min(), d.max()
