@@ -1,20 +1,28 @@
-"""NMPC refinement: our batched projected-gradient solver against CasADi + IPOPT.
+"""NMPC refinement: our batched projected Gauss-Newton solver against CasADi + IPOPT.
 
-Builds random instances (curved centrelines, tips near them, intents that are fine, that break
-the curvature limit, or that would leave the tube around the centreline), solves the *same*
-discretised problem with CasADi nlpsol / IPOPT (multiple shooting, tol 1e-6, exact Hessian) and
-with :func:`endojax.control.nmpc.solve`, and reports the cost gap, constraint violations and
-time per solve. Both costs are evaluated by the same float64 objective.
+Builds random feasible instances (curved centrelines, tips inside the tube, intents that are fine,
+that break the curvature limit, or that would leave the tube), solves the *same* discretised
+problem with CasADi nlpsol / IPOPT (multiple shooting, tol 1e-6, exact Hessian) and with
+:func:`endojax.control.nmpc.solve`, and reports the cost gap, constraint violations and time per
+solve. Both costs are evaluated by the same float64 objective.
 
-    python experiments/bench_nmpc.py --out benchmarks/                 # CPU, with IPOPT
-    python experiments/bench_nmpc.py --no-ipopt --out benchmarks/      # GPU machine (no casadi)
+The problem is non-convex (heading, the two-sided control set, the tube) and IPOPT's answer depends
+on its initial guess, so the reference is the best feasible IPOPT solution over the same three
+kinds of initial guess our solver starts from (the projected intent repeated, u = 0, the
+centreline-following controls).
 
-Writes ``benchmarks/nmpc_<device>.json`` and ``.md``.
+    python experiments/bench_nmpc.py --out benchmarks/                     # CPU, with IPOPT
+    python experiments/bench_nmpc.py --no-ipopt --reference benchmarks/nmpc_ipopt_reference.json \
+        --batches 1,4096 --out OUT/                                         # GPU machine (no casadi)
+
+Writes ``nmpc_<device>.json`` and ``.md`` into --out (and, with IPOPT, the per-instance reference
+costs ``nmpc_ipopt_reference.json``, which a run without casadi uses for the cost gap).
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import os
 import platform
@@ -48,24 +56,64 @@ def random_path(rng: np.random.Generator, m: int) -> np.ndarray:
     return path
 
 
-def make_instances(seed: int, n: int, config: nmpc.NMPCConfig, m: int = 32):
-    """Random problems as float64 numpy arrays.
+def _np_distance(p: np.ndarray, path: np.ndarray) -> np.ndarray:
+    """(K,) distance in mm from points p (K, 2) to the polyline path (M, 2) (numpy, float64)."""
+    a, e = path[:-1], np.diff(path, axis=0)
+    ap = p[:, None, :] - a[None]
+    t = np.clip(np.sum(ap * e, -1) / np.maximum(np.sum(e * e, -1), 1e-12), 0.0, 1.0)
+    return np.sqrt(np.min(np.sum((ap - t[..., None] * e) ** 2, -1), axis=1))
 
-    Returns dict with x0 (n, 5), u_rl (n, 2), x_ref (n, H+1, 5), path (n, m, 2), lam (n,), kind (n,).
+
+def _np_point_at_arclength(path: np.ndarray, s: float):
+    """Point (2,) and unit tangent (2,) of the polyline at arc length s (numpy, float64)."""
+    seg = np.diff(path, axis=0)
+    length = np.linalg.norm(seg, axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(length)])
+    j = int(np.clip(np.searchsorted(cum, s) - 1, 0, len(seg) - 1))
+    while length[j] < 1e-9 and j > 0:  # padded tail: use the last real segment
+        j -= 1
+    t = np.clip((s - cum[j]) / max(length[j], 1e-9), 0.0, 1.0)
+    return path[j] + t * seg[j], seg[j] / max(length[j], 1e-9)
+
+
+def braking_positions(x0: np.ndarray, config: nmpc.NMPCConfig) -> np.ndarray:
+    """(H + 1, 2) tip positions under u = 0 (the tip brakes: v decays by (1 - a) per step)."""
+    p, v = x0[:2].copy(), x0[2:4].copy()
+    out = [p.copy()]
+    for _ in range(config.horizon):
+        p = p + v * config.dt_s
+        v = (1.0 - config.smoothing) * v
+        out.append(p.copy())
+    return np.asarray(out)
+
+
+def make_instances(seed: int, n: int, config: nmpc.NMPCConfig, m: int = 32, margin: float = 0.9):
+    """Random problems as float64 numpy arrays, each with a known feasible point.
+
+    The tip starts within 1.2 mm of a curved centreline, heading up to 0.5 rad off it, at up to
+    20 mm/s. States are redrawn until braking (u = 0, which is admissible) keeps d_C <= margin *
+    d_max at x_2 .. x_H, so every instance is feasible. A third of the intents are ordinary, a third
+    slow and turning hard (curvature binds), a third fast and turning away (they would leave the
+    tube: d_C binds; some lie outside the box). lambda is drawn from {0, 0.1, 0.1, 0.3, 0.5, 0.9}.
+    Pure numpy up to x_ref (float64), so every device builds the same instances.
+
+    Returns dict with x0 (n, 5), u_rl (n, 2), x_ref (n, H+1, 5), path (n, m, 2), lam (n,), kind (n,),
+    redraws (n,) (rejected start states per instance).
     """
     rng = np.random.default_rng(seed)
-    out = {k: [] for k in ("x0", "u_rl", "path", "lam", "kind")}
+    out = {k: [] for k in ("x0", "u_rl", "path", "lam", "kind", "redraws")}
     for i in range(n):
         path = random_path(rng, m)
         length = np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1))
-        s0 = rng.uniform(0.0, 0.3) * length
-        p, t = (np.asarray(a) for a in kinematic.point_at_arclength(jnp.asarray(path), jnp.asarray(s0)))
-        normal = np.array([-t[1], t[0]])
-        pos = p + rng.uniform(-1.2, 1.2) * normal
-        th = np.arctan2(t[1], t[0]) + rng.uniform(-0.5, 0.5)
-        speed = rng.uniform(0.0, 20.0)
-        dv = th + rng.uniform(-0.15, 0.15)
-        x0 = np.array([pos[0], pos[1], speed * np.cos(dv), speed * np.sin(dv), th])
+        for tries in range(1000):
+            p, t = _np_point_at_arclength(path, rng.uniform(0.0, 0.3) * length)
+            pos = p + rng.uniform(-1.2, 1.2) * np.array([-t[1], t[0]])
+            th = np.arctan2(t[1], t[0]) + rng.uniform(-0.5, 0.5)
+            speed = rng.uniform(0.0, 20.0)
+            dv = th + rng.uniform(-0.15, 0.15)
+            x0 = np.array([pos[0], pos[1], speed * np.cos(dv), speed * np.sin(dv), th])
+            if np.all(_np_distance(braking_positions(x0, config)[2:], path) <= margin * config.d_max_mm):
+                break
         kind = i % 3
         if kind == 0:  # ordinary intent
             u = np.array([rng.uniform(0.0, 35.0), rng.uniform(-1.0, 1.0)])
@@ -78,6 +126,7 @@ def make_instances(seed: int, n: int, config: nmpc.NMPCConfig, m: int = 32):
         out["path"].append(path)
         out["lam"].append(rng.choice([0.0, 0.1, 0.1, 0.3, 0.5, 0.9]))
         out["kind"].append(kind)
+        out["redraws"].append(tries)
     inst = {k: np.asarray(v) for k, v in out.items()}
     ref = jax.vmap(lambda x, pth: kinematic.reference_trajectory(x, pth, config.horizon, config.dt_s, config.v_ref_mm_s))
     with jax.enable_x64(True):
@@ -186,11 +235,60 @@ class IpoptReference:
         return u, status, dt
 
 
+def initial_guesses(config, inst):
+    """(3, n, H, 2) IPOPT's initial guesses: the projected intent repeated, u = 0, and the
+    centreline-following controls projected (the kinds of start our multi-start uses)."""
+    c = config
+    with jax.enable_x64(True):
+        r = jnp.asarray([c.r_v_s2_per_mm2, c.r_omega_s2_per_rad2])
+        intent = project(jnp.asarray(inst["u_rl"]), c.u_min, c.u_max, c.kappa_max_rad_mm, c.eps_mm_s, r)
+        intent = jnp.broadcast_to(intent[:, None, :], (intent.shape[0], c.horizon, 2))
+        follow = jax.vmap(lambda x, xr: nmpc.reference_controls(c, x, xr))(jnp.asarray(inst["x0"]), jnp.asarray(inst["x_ref"]))
+        follow = project(follow, c.u_min, c.u_max, c.kappa_max_rad_mm, c.eps_mm_s, r)
+        return np.stack([np.asarray(intent), np.zeros(intent.shape), np.asarray(follow)])
+
+
+IPOPT_OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+def run_ipopt(config, inst, m):
+    """Best feasible IPOPT solution per instance over :func:`initial_guesses`.
+
+    Returns dict: u (n, H, 2) best (NaN where none is feasible), j (n,) its float64 cost (inf where
+    none), ok (n,) bool, status (3, n), seconds (3, n), j_all (3, n).
+    """
+    ref = IpoptReference(config, m)
+    guesses = initial_guesses(config, inst)
+    n = inst["x0"].shape[0]
+    u_all, status, secs = np.zeros(guesses.shape), [], []
+    for s in range(guesses.shape[0]):
+        st_s, t_s = [], []
+        for i in range(n):
+            u, st, dt = ref.solve(inst["x0"][i], inst["u_rl"][i], inst["x_ref"][i], inst["path"][i], inst["lam"][i],
+                                  guesses[s, i])
+            u_all[s, i] = u
+            st_s.append(st)
+            t_s.append(dt)
+        status.append(st_s)
+        secs.append(t_s)
+    status, secs = np.asarray(status), np.asarray(secs)
+    j_all = np.full((guesses.shape[0], n), np.inf)
+    for s in range(guesses.shape[0]):
+        j, box, curv, dc = evaluate(config, inst, u_all[s])
+        good = np.isin(status[s], IPOPT_OK) & (dc <= 1e-3 * config.d_max_mm) & (box <= 1e-6) & (curv <= 1e-6)
+        j_all[s] = np.where(good, j, np.inf)
+    best = np.argmin(j_all, axis=0)
+    ok = np.isfinite(j_all.min(axis=0))
+    u_best = np.where(ok[:, None, None], u_all[best, np.arange(n)], np.nan)
+    return {"u": u_best, "j": j_all.min(axis=0), "ok": ok, "status": status, "seconds": secs, "j_all": j_all,
+            "best_start": best}
+
+
 # ----------------------------------------------------------------------------- evaluation
 
 
 def evaluate(config, inst, u):
-    """float64 cost and violations of controls u (n, H, 2) on the instances."""
+    """float64 cost and violations (box, curvature rad/s, d_C mm) of controls u (n, H, 2)."""
     c = config
     with jax.enable_x64(True):
 
@@ -216,63 +314,47 @@ def cost_gap(j_ours, j_ipopt, floor=GAP_FLOOR):
     return (np.asarray(j_ours) - np.asarray(j_ipopt)) / np.maximum(np.asarray(j_ipopt), floor)
 
 
-def projected_intent(config, inst):
-    """(n, H, 2) the intent projected onto the control set in the R-norm, repeated (initial guess)."""
-    c = config
-    with jax.enable_x64(True):
-        u = project(jnp.asarray(inst["u_rl"]), c.u_min, c.u_max, c.kappa_max_rad_mm, c.eps_mm_s,
-                    jnp.asarray([c.r_v_s2_per_mm2, c.r_omega_s2_per_rad2]))
-    return np.repeat(np.asarray(u)[:, None, :], c.horizon, axis=1)
+def step_fn(config, dtype=jnp.float32):
+    """jit of one receding-horizon step for a batch: reference trajectory, warm-started solve, shift.
+
+    (x0 (B, 5), u_rl (B, 2), path (B, M, 2), warm (B, ...), weights (B, ...)) -> (Solution, WarmStart).
+    """
+
+    def one(x0, url, path, warm, w):
+        x_ref = kinematic.reference_trajectory(x0, path, config.horizon, config.dt_s, config.v_ref_mm_s)
+        sol = nmpc.solve(config, x0, url, x_ref, path, warm, w)
+        return sol, nmpc.shift(sol)
+
+    return jax.jit(jax.vmap(one))
 
 
-def ours_solver(config, dtype=jnp.float32, chunk=None):
-    """jit(vmap(solve)) over instances with per-instance weights; ``chunk``: lax.map over vmapped
-    chunks of that many instances (cache-friendlier on CPU)."""
-
-    def one(x0, url, xref, path, w):
-        return nmpc.solve(config, x0, url, xref, path, None, w)
-
-    if not chunk:
-        return jax.jit(jax.vmap(one))
-    return jax.jit(lambda *a: jax.lax.map(lambda t: one(*t), a, batch_size=int(chunk)))
+def cold_batch(config, b, dtype=jnp.float32):
+    return jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), nmpc.cold_start(config, dtype))
 
 
-def run_ours(config, inst, dtype=jnp.float32):
-    f = ours_solver(config, dtype)
-    args = [jnp.asarray(inst[k], dtype) for k in ("x0", "u_rl", "x_ref", "path")]
-    sol = f(*args, weights_for(config, inst["lam"], dtype))
-    return jax.tree.map(np.asarray, sol)
+def tile(inst, b):
+    """The instances repeated to b rows (numpy dict)."""
+    idx = np.arange(b) % inst["x0"].shape[0]
+    return {k: v[idx] for k, v in inst.items()}
 
 
-def time_call(f, args, repeats: int) -> float:
-    """Median seconds per call (after one warm-up / compile call)."""
+def device_args(sel, config, dtype=jnp.float32):
+    return ([jnp.asarray(sel[k], dtype) for k in ("x0", "u_rl", "path")], weights_for(config, sel["lam"], dtype))
+
+
+def time_batch(f, args, budget_s: float = 3.0, max_repeats: int = 30):
+    """(compile + first call s, median s per call): repeats fill about ``budget_s``."""
+    t0 = time.perf_counter()
     jax.block_until_ready(f(*args))
-    ts = []
-    for _ in range(repeats):
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(f(*args))
+    ts = [time.perf_counter() - t0]
+    for _ in range(int(min(max_repeats, max(0, budget_s / max(ts[0], 1e-6) - 1)))):
         t0 = time.perf_counter()
         jax.block_until_ready(f(*args))
         ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
-
-
-def time_batches(config, batches, m, dtype=jnp.float32, chunk=None):
-    """ms per receding-horizon step (one batched solve) for each batch size."""
-    rows = []
-    for b in batches:
-        use_chunk = chunk if chunk and b > chunk else None
-        inst = make_instances(1234, min(b, 256), config, m)
-        idx = np.arange(b) % inst["x0"].shape[0]
-        sel = {k: v[idx] for k, v in inst.items()}
-        args = [jnp.asarray(sel[k], dtype) for k in ("x0", "u_rl", "x_ref", "path")]
-        w = weights_for(config, sel["lam"], dtype)
-        f = ours_solver(config, dtype, use_chunk)
-        repeats = 30 if b <= 64 else (5 if b <= 1024 else 3)
-        sec = time_call(lambda *a: f(*a, w), args, repeats)
-        rows.append({"batch": int(b), "ms_per_step": 1e3 * sec, "us_per_solve": 1e6 * sec / b,
-                     "chunk": int(use_chunk) if use_chunk else None})
-        print(f"  batch {b:5d}: {1e3 * sec:9.3f} ms per step, {1e6 * sec / b:8.2f} us per solve"
-              + (f" (chunks of {use_chunk})" if use_chunk else ""), flush=True)
-    return rows
+    return first, float(np.median(ts)), len(ts)
 
 
 def device_name() -> str:
@@ -292,40 +374,75 @@ def device_name() -> str:
 
 
 def slug(name: str) -> str:
-    s = name.split(":", 1)[0] if name.startswith("cpu") else name.split(":", 1)[1]
-    return re.sub(r"[^a-z0-9]+", "_", s.lower()).strip("_")
+    return re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_")
+
+
+def parse_overrides(items):
+    """NMPCConfig overrides from "key=value" strings (values as Python literals)."""
+    out = {}
+    for item in items or []:
+        key, _, value = item.partition("=")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
+
+
+def summarise(config, inst, j_ours, box, curv, dc, j_ref, ok):
+    """Gap statistics over the instances with a feasible reference (``ok``)."""
+    gap = cost_gap(j_ours, j_ref)
+    g = gap[ok]
+    tol = 1e-3 * config.d_max_mm
+    out = {
+        "compared_instances": int(ok.sum()),
+        "median_cost_gap": float(np.median(g)),
+        "p95_cost_gap": float(np.percentile(g, 95)),
+        "p90_cost_gap": float(np.percentile(g, 90)),
+        "max_cost_gap": float(g.max()),
+        "min_cost_gap": float(g.min()),
+        "fraction_gap_within_1pct": float(np.mean(g <= 1e-2)),
+        "fraction_gap_within_5pct": float(np.mean(g <= 5e-2)),
+        "fraction_ours_better_by_1pct": float(np.mean(g < -1e-2)),
+        "gap_floor": GAP_FLOOR,
+        "cost_gap_by_kind": {},
+        "cost_gap_by_lambda": {},
+    }
+    for k, name in enumerate(("ordinary", "curvature", "leaving_tube")):
+        sel = ok & (inst["kind"] == k)
+        out["cost_gap_by_kind"][name] = {"n": int(sel.sum()), "median_cost_gap": float(np.median(gap[sel])),
+                                         "p95_cost_gap": float(np.percentile(gap[sel], 95))}
+    for lam in np.unique(inst["lam"]):
+        sel = ok & (inst["lam"] == lam)
+        out["cost_gap_by_lambda"][f"{lam:g}"] = {
+            "n": int(sel.sum()), "median_cost_gap": float(np.median(gap[sel])),
+            "p95_cost_gap": float(np.percentile(gap[sel], 95)), "dc_violated": int(np.sum(dc[sel] > tol))}
+    return out
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--horizon", type=int, default=20)
     ap.add_argument("--instances", type=int, default=200)
-    ap.add_argument("--batches", type=str, default="1,64,1024,4096")
+    ap.add_argument("--batches", type=str, default="1,64,256", help="batch sizes to time (comma list)")
     ap.add_argument("--points", type=int, default=32, help="centreline polyline points M")
-    ap.add_argument("--no-ipopt", action="store_true", help="skip the CasADi/IPOPT comparison")
-    ap.add_argument("--outer", type=int, default=None, help="override NMPCConfig.outer_iterations")
-    ap.add_argument("--inner", type=int, default=None, help="override NMPCConfig.inner_iterations")
-    ap.add_argument("--unroll", type=int, default=None, help="override NMPCConfig.scan_unroll")
-    ap.add_argument("--chunk", type=int, default=0,
-                    help="time batches larger than this as lax.map over vmapped chunks (CPU cache); 0 = one vmap")
+    ap.add_argument("--no-ipopt", action="store_true", help="skip CasADi/IPOPT (e.g. on a GPU machine without casadi)")
+    ap.add_argument("--reference", type=str, default="",
+                    help="with --no-ipopt: per-instance IPOPT costs (nmpc_ipopt_reference.json) for the cost gap")
+    ap.add_argument("--set", action="append", metavar="KEY=VALUE", help="NMPCConfig override (repeatable)")
+    ap.add_argument("--time-budget", type=float, default=3.0, help="seconds of repeats per batch size")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=str, default="benchmarks/")
     args = ap.parse_args(argv)
 
-    over = {"horizon": args.horizon}
-    if args.outer is not None:
-        over["outer_iterations"] = args.outer
-    if args.inner is not None:
-        over["inner_iterations"] = args.inner
-    if args.unroll is not None:
-        over["scan_unroll"] = args.unroll
-    config = nmpc.default_config(**over)
+    config = nmpc.default_config(horizon=args.horizon, **parse_overrides(args.set))
     dev = device_name()
-    print(f"device: {dev}  horizon {config.horizon}  iterations {config.outer_iterations}x{config.inner_iterations}")
-
+    t_start = time.time()
+    print(f"device: {dev}  horizon {config.horizon}  {config.method}: {config.homotopy_rounds} homotopy rounds x "
+          f"{config.homotopy_iterations} + {config.outer_iterations - config.homotopy_rounds} AL rounds x "
+          f"{config.inner_iterations} iterations, {1 + len(config.starts)} starts", flush=True)
     inst = make_instances(args.seed, args.instances, config, args.points)
-    sol = run_ours(config, inst)
-    j_ours, box_o, curv_o, dc_o = evaluate(config, inst, sol.u)
+    batches = [int(b) for b in args.batches.split(",") if b]
     result = {
         "device": dev,
         "command": "python experiments/bench_nmpc.py " + " ".join(argv if argv is not None else sys.argv[1:]),
@@ -334,84 +451,96 @@ def main(argv=None):
         "dtype": "float32",
         "horizon": config.horizon,
         "instances": int(args.instances),
+        "seed": int(args.seed),
         "path_points": int(args.points),
-        "iterations": {"outer": config.outer_iterations, "inner": config.inner_iterations},
+        "iterations": {"homotopy_rounds": config.homotopy_rounds, "homotopy_iterations": config.homotopy_iterations,
+                       "al_rounds": config.outer_iterations, "iterations_per_round": config.inner_iterations,
+                       "starts": 1 + len(config.starts)},
         "config": {k: v for k, v in vars(config).items()},
-        "max_violation": {
-            "box": float(box_o.max()),
-            "curvature_rad_s": float(curv_o.max()),
-            "d_c_mm": float(dc_o.max()),
-            "d_c_limit_mm": 1e-3 * config.d_max_mm,
-        },
+        "instance_redraws_mean": float(inst["redraws"].mean()),
     }
 
+    # Quality: our float32 solutions (cold start) on the instances, evaluated in float64. The solve runs
+    # through the same compiled step as the largest timed batch when the instances fit in it.
+    big = max(batches + [args.instances])
+    f = step_fn(config)
+    sel = tile(inst, big)
+    xs, w = device_args(sel, config)
+    t0 = time.perf_counter()
+    sol, _ = jax.block_until_ready(f(*xs, cold_batch(config, big), w))
+    result["compile_and_first_call_s"] = time.perf_counter() - t0
+    u_ours = np.asarray(sol.u)[: args.instances]
+    j_ours, box_o, curv_o, dc_o = evaluate(config, inst, u_ours)
+    tol = 1e-3 * config.d_max_mm
+    result["max_violation"] = {"box": float(box_o.max()), "curvature_rad_s": float(curv_o.max()),
+                               "d_c_mm": float(dc_o.max()), "d_c_limit_mm": tol,
+                               "d_c_violated_instances": int(np.sum(dc_o > tol))}
+    result["ours_cost"] = [float(a) for a in j_ours]
+
+    j_ref = ok = None
     if not args.no_ipopt:
-        ref = IpoptReference(config, args.points)
-        u0 = projected_intent(config, inst)
-        u_ip, status, secs = [], [], []
-        for i in range(args.instances):
-            u, st, s = ref.solve(inst["x0"][i], inst["u_rl"][i], inst["x_ref"][i], inst["path"][i], inst["lam"][i], u0[i])
-            u_ip.append(u)
-            status.append(st)
-            secs.append(s)
-        u_ip = np.asarray(u_ip)
-        ok = np.array([s in ("Solve_Succeeded", "Solved_To_Acceptable_Level") for s in status])
-        j_ip, box_i, curv_i, dc_i = evaluate(config, inst, u_ip)
-        gap = cost_gap(j_ours, j_ip)
-        g = gap[ok]
-        print(f"IPOPT solved {ok.sum()}/{len(ok)}; median {1e3 * np.median(secs):.2f} ms per solve")
-        print(f"cost gap (ours - ipopt)/ipopt: median {np.median(g):.2e}, p95 {np.percentile(g, 95):.2e}, max {g.max():.2e}")
-        per_kind = {}
-        for k, name in enumerate(("ordinary", "curvature", "leaving_tube")):
-            sel = ok & (inst["kind"] == k)
-            per_kind[name] = {"n": int(sel.sum()), "median_cost_gap": float(np.median(gap[sel])),
-                              "p95_cost_gap": float(np.percentile(gap[sel], 95))}
-        per_lam = {}
-        for lam in np.unique(inst["lam"]):
-            sel = ok & (inst["lam"] == lam)
-            per_lam[f"{lam:g}"] = {"n": int(sel.sum()), "median_cost_gap": float(np.median(gap[sel])),
-                                   "p95_cost_gap": float(np.percentile(gap[sel], 95)),
-                                   "dc_violated": int(np.sum(dc_o[sel] > 1e-3 * config.d_max_mm))}
-        tol = 1e-3 * config.d_max_mm
-        active_dc = float(np.mean(np.asarray(sol.multipliers).max(axis=1)[ok] > 0))
-        result.update(
-            {
-                "ipopt_solved": int(ok.sum()),
-                "ipopt_status_counts": {s: status.count(s) for s in sorted(set(status))},
-                "median_cost_gap": float(np.median(g)),
-                "p95_cost_gap": float(np.percentile(g, 95)),
-                "p90_cost_gap": float(np.percentile(g, 90)),
-                "max_cost_gap": float(g.max()),
-                "min_cost_gap": float(g.min()),
-                "fraction_gap_within_1pct": float(np.mean(g <= 1e-2)),
-                "fraction_gap_within_5pct": float(np.mean(g <= 5e-2)),
-                "gap_floor": GAP_FLOOR,
-                "cost_gap_by_kind": per_kind,
-                "cost_gap_by_lambda": per_lam,
-                # Over the instances IPOPT solves (feasible ones); "all" includes IPOPT-infeasible ones.
-                "max_violation": {
-                    "box": float(box_o[ok].max()),
-                    "curvature_rad_s": float(curv_o[ok].max()),
-                    "d_c_mm": float(dc_o[ok].max()),
-                    "d_c_limit_mm": tol,
-                    "d_c_violated_instances": int(np.sum(dc_o[ok] > tol)),
-                },
-                "max_violation_all_instances": {
-                    "box": float(box_o.max()), "curvature_rad_s": float(curv_o.max()), "d_c_mm": float(dc_o.max())},
-                "fraction_dc_active": active_dc,
-                "fraction_curvature_active": float(np.mean(
-                    np.abs(np.abs(u_ip[:, :, 1]) - config.kappa_max_rad_mm * (np.abs(u_ip[:, :, 0]) + config.eps_mm_s)).min(1)[ok] < 1e-4)),
-                "ipopt_ms_per_solve": 1e3 * float(np.median(secs)),
-                "ipopt_ms_p95": 1e3 * float(np.percentile(secs, 95)),
-                "ipopt_max_violation": {"box": float(box_i[ok].max()), "curvature_rad_s": float(curv_i[ok].max()),
-                                        "d_c_mm": float(dc_i[ok].max())},
-            }
-        )
-    print("timing ours:")
-    batches = [int(b) for b in args.batches.split(",") if b]
-    rows = time_batches(config, batches, args.points, chunk=args.chunk or None)
+        print("IPOPT from 3 initial guesses per instance ...", flush=True)
+        ip = run_ipopt(config, inst, args.points)
+        j_ref, ok = ip["j"], ip["ok"]
+        j_int, box_i, curv_i, dc_i = evaluate(config, inst, np.where(ok[:, None, None], ip["u"], 0.0))
+        statuses = ip["status"].reshape(-1).tolist()
+        result.update({
+            "ipopt_status_counts": {s: statuses.count(s) for s in sorted(set(statuses))},
+            "ipopt_feasible_instances": int(ok.sum()),
+            "ipopt_best_start_counts": {name: int(np.sum(ip["best_start"][ok] == s))
+                                        for s, name in enumerate(("intent", "zero", "centreline"))},
+            "ipopt_ms_per_solve": 1e3 * float(np.median(ip["seconds"])),
+            "ipopt_ms_per_solve_from_intent": 1e3 * float(np.median(ip["seconds"][0])),
+            "ipopt_ms_p95": 1e3 * float(np.percentile(ip["seconds"], 95)),
+            "ipopt_ms_three_starts_median": 1e3 * float(np.median(ip["seconds"].sum(0))),
+            "ipopt_max_violation": {"box": float(box_i[ok].max()), "curvature_rad_s": float(curv_i[ok].max()),
+                                    "d_c_mm": float(dc_i[ok].max())},
+            "ipopt_single_start_cost_gap_vs_best": {
+                name: {"median": float(np.median(cost_gap(ip["j_all"][s][ok], j_ref[ok]))),
+                       "p95": float(np.percentile(cost_gap(ip["j_all"][s][ok], j_ref[ok]), 95))}
+                for s, name in enumerate(("intent", "zero", "centreline"))},
+        })
+        os.makedirs(args.out, exist_ok=True)
+        ref_path = os.path.join(args.out, "nmpc_ipopt_reference.json")
+        with open(ref_path, "w") as fh:
+            json.dump({"seed": args.seed, "instances": args.instances, "horizon": config.horizon,
+                       "path_points": args.points, "j_ipopt": [float(a) if np.isfinite(a) else None for a in j_ref]},
+                      fh, indent=0)
+        print(f"wrote {ref_path}")
+    elif args.reference:
+        with open(args.reference) as fh:
+            ref = json.load(fh)
+        same = (ref["seed"], ref["instances"], ref["horizon"], ref["path_points"]) == (
+            args.seed, args.instances, config.horizon, args.points)
+        if not same:
+            raise SystemExit(f"--reference {args.reference} was made for other instances: {ref}")
+        j_ref = np.array([np.inf if a is None else a for a in ref["j_ipopt"]])
+        ok = np.isfinite(j_ref)
+        result["reference_file"] = args.reference
+    if j_ref is not None:
+        result.update(summarise(config, inst, j_ours, box_o, curv_o, dc_o, j_ref, ok))
+        result["max_violation_compared"] = {
+            "box": float(box_o[ok].max()), "curvature_rad_s": float(curv_o[ok].max()),
+            "d_c_mm": float(dc_o[ok].max()), "d_c_violated_instances": int(np.sum(dc_o[ok] > tol))}
+        print(f"cost gap vs IPOPT over {ok.sum()} instances: median {result['median_cost_gap']:.2e}, "
+              f"p95 {result['p95_cost_gap']:.2e}, max {result['max_cost_gap']:.2e}", flush=True)
+    print(f"violations: box {box_o.max():.1e}, curvature {curv_o.max():.1e} rad/s, d_C {dc_o.max():.1e} mm", flush=True)
+
+    print("timing one receding-horizon step (reference + warm-started solve + shift):", flush=True)
+    rows = []
+    for b in batches:
+        sel = tile(inst, b)
+        xs, w = device_args(sel, config)
+        fb = f if b == big else step_fn(config)
+        sol, warm = fb(*xs, cold_batch(config, b), w)  # a previous step's solution to warm-start from
+        first, sec, n_rep = time_batch(fb, (*xs, warm, w), args.time_budget)
+        rows.append({"batch": int(b), "ms_per_step": 1e3 * sec, "us_per_solve": 1e6 * sec / b,
+                     "first_call_s": first, "repeats": n_rep})
+        print(f"  batch {b:5d}: {1e3 * sec:10.3f} ms per step, {1e6 * sec / b:9.2f} us per solve "
+              f"({n_rep} repeats; first call {first:.1f} s)", flush=True)
     result["batches"] = rows
     result["load_average_at_end"] = list(os.getloadavg())
+    result["wall_s"] = time.time() - t_start
     single = [r for r in rows if r["batch"] == 1]
     if single:
         result["ours_single_ms"] = single[0]["ms_per_step"]
@@ -419,63 +548,84 @@ def main(argv=None):
     os.makedirs(args.out, exist_ok=True)
     stem = os.path.join(args.out, f"nmpc_{slug(dev)}" + ("" if config.horizon == 20 else f"_h{config.horizon}"))
     with open(stem + ".json", "w") as fh:
-        json.dump(result, fh, indent=2, default=float)
+        json.dump(result, fh, indent=1, default=float)
     with open(stem + ".md", "w") as fh:
         fh.write(markdown(result))
-    print(f"wrote {stem}.json and {stem}.md")
+    print(f"wrote {stem}.json and {stem}.md ({result['wall_s']:.0f} s)")
     return result
 
 
 def markdown(r) -> str:
+    it = r["iterations"]
     lines = [
         f"# NMPC refinement benchmark: {r['device']}",
         "",
-        f"jax {r['jax']}, {r['dtype']}, horizon H = {r['horizon']}, {r['instances']} random instances, "
-        f"centreline M = {r['path_points']} points, {r['iterations']['outer']} AL rounds x "
-        f"{r['iterations']['inner']} FISTA iterations. Generated by `experiments/bench_nmpc.py`.",
+        f"jax {r['jax']}, {r['dtype']}, horizon H = {r['horizon']}, {r['instances']} random feasible instances "
+        f"(seed {r['seed']}), centreline M = {r['path_points']} points. Solver: projected Gauss-Newton, "
+        f"{it['homotopy_rounds']} homotopy rounds x {it['homotopy_iterations']} + "
+        f"{it['al_rounds'] - it['homotopy_rounds']} AL rounds x {it['iterations_per_round']} iterations, "
+        f"{it['starts']} starts. Command: `{r['command']}`.",
         "",
     ]
+    mv = r["max_violation"]
     if "median_cost_gap" in r:
-        mv, iv = r["max_violation"], r["ipopt_max_violation"]
+        iv = r.get("ipopt_max_violation")
+        ip = lambda key, fmt: (format(iv[key], fmt) if iv else "-")  # noqa: E731
+        ipms = f"{r['ipopt_ms_per_solve']:.2f} (median of one start)" if "ipopt_ms_per_solve" in r else "-"
         lines += [
             "| quantity | ours | CasADi + IPOPT (tol 1e-6) | target |",
             "|---|---|---|---|",
             f"| median cost gap (J_ours - J_ipopt) / J_ipopt | {r['median_cost_gap']:.2e} | 0 | <= 1e-2 |",
             f"| p95 cost gap | {r['p95_cost_gap']:.2e} | 0 | <= 5e-2 |",
-            f"| max box violation | {mv['box']:.1e} | {iv['box']:.1e} | <= 1e-6 |",
-            f"| max curvature violation (rad/s) | {mv['curvature_rad_s']:.1e} | {iv['curvature_rad_s']:.1e} | <= 1e-6 |",
+            f"| max box violation | {mv['box']:.1e} | {ip('box', '.1e')} | <= 1e-6 |",
+            f"| max curvature violation (rad/s) | {mv['curvature_rad_s']:.1e} | {ip('curvature_rad_s', '.1e')} | <= 1e-6 |",
             f"| max d_C violation (mm) | {mv['d_c_mm']:.1e} ({mv['d_c_violated_instances']} instances > limit) | "
-            f"{iv['d_c_mm']:.1e} | <= {mv['d_c_limit_mm']:.0e} |",
-            f"| ms per solve (single) | {r.get('ours_single_ms', float('nan')):.3f} | {r['ipopt_ms_per_solve']:.2f} (median) | < 0.5, >= 10x faster |",
+            f"{ip('d_c_mm', '.1e')} | <= {mv['d_c_limit_mm']:.0e} |",
+            f"| ms per solve (single) | {r.get('ours_single_ms', float('nan')):.3f} | {ipms} | < 0.5, >= 10x faster |",
             "",
-            f"IPOPT solved {r['ipopt_solved']} / {r['instances']} ({r['ipopt_status_counts']}); gaps and violations are over "
-            f"those (relative gap with J_ipopt floored at {r['gap_floor']:g}). Gap within 1%: "
-            f"{100 * r['fraction_gap_within_1pct']:.0f}% of instances, within 5%: {100 * r['fraction_gap_within_5pct']:.0f}%. "
-            f"d_C active at our solution: {100 * r['fraction_dc_active']:.0f}%; curvature active at IPOPT's: "
-            f"{100 * r['fraction_curvature_active']:.0f}%.",
+            f"Cost gaps over the {r['compared_instances']} instances where IPOPT found a feasible solution (J_ipopt "
+            f"floored at {r['gap_floor']:g}); violations over all {r['instances']}. Gap within 1%: "
+            f"{100 * r['fraction_gap_within_1pct']:.1f}% of instances, within 5%: "
+            f"{100 * r['fraction_gap_within_5pct']:.1f}%, ours better by > 1%: "
+            f"{100 * r['fraction_ours_better_by_1pct']:.1f}%; max gap {r['max_cost_gap']:.2f}.",
             "",
-            "| lambda_MPC | n | median gap | p95 gap | d_C violated |",
-            "|---|---|---|---|---|",
         ]
+        if "ipopt_status_counts" in r:
+            lines += [
+                f"IPOPT reference: the best feasible of 3 IPOPT solves per instance (from the projected intent, "
+                f"u = 0, the centreline-following controls); statuses {r['ipopt_status_counts']}; best start "
+                f"{r['ipopt_best_start_counts']}. A single IPOPT start against that best: "
+                + ", ".join(f"{k} median {v['median']:.1e} / p95 {v['p95']:.2f}"
+                            for k, v in r["ipopt_single_start_cost_gap_vs_best"].items())
+                + f". IPOPT time per solve: median {r['ipopt_ms_per_solve']:.1f} ms (from the intent "
+                f"{r['ipopt_ms_per_solve_from_intent']:.1f} ms), p95 {r['ipopt_ms_p95']:.1f} ms, three starts "
+                f"{r['ipopt_ms_three_starts_median']:.1f} ms.",
+                "",
+            ]
+        else:
+            lines += [f"IPOPT costs from `{r.get('reference_file')}` (same instances, made on the CPU).", ""]
+        lines += ["| lambda_MPC | n | median gap | p95 gap | d_C violated |", "|---|---|---|---|---|"]
         for lam, row in r["cost_gap_by_lambda"].items():
             lines.append(f"| {lam} | {row['n']} | {row['median_cost_gap']:.2e} | {row['p95_cost_gap']:.2e} | {row['dc_violated']} |")
-        lines += [
-            "",
-        ]
+        lines += ["", "| intent kind | n | median gap | p95 gap |", "|---|---|---|---|"]
+        for kind, row in r["cost_gap_by_kind"].items():
+            lines.append(f"| {kind} | {row['n']} | {row['median_cost_gap']:.2e} | {row['p95_cost_gap']:.2e} |")
+        lines.append("")
     else:
-        mv = r["max_violation"]
         lines += [
             f"Max violations (ours): box {mv['box']:.1e}, curvature {mv['curvature_rad_s']:.1e} rad/s, "
-            f"d_C {mv['d_c_mm']:.1e} mm (limit {mv['d_c_limit_mm']:.0e}). IPOPT comparison not run here.",
+            f"d_C {mv['d_c_mm']:.1e} mm (limit {mv['d_c_limit_mm']:.0e}). No IPOPT comparison in this run.",
             "",
         ]
-    if "load_average_at_start" in r:
-        lines += [f"1-minute load average at start / end: {r['load_average_at_start'][0]:.1f} / "
-                  f"{r['load_average_at_end'][0]:.1f} (a shared machine inflates the times).", ""]
-    lines += ["| batch | ms per receding-horizon step | us per solve | how |", "|---|---|---|---|"]
+    lines += [f"1-minute load average at start / end: {r['load_average_at_start'][0]:.1f} / "
+              f"{r['load_average_at_end'][0]:.1f} (other jobs on a shared machine inflate the times). "
+              f"Compile + first call of the largest batch: {r['compile_and_first_call_s']:.1f} s; whole run "
+              f"{r['wall_s']:.0f} s.", ""]
+    lines += ["| batch | ms per receding-horizon step | us per solve | repeats |", "|---|---|---|---|"]
     for row in r["batches"]:
-        how = f"lax.map over vmapped chunks of {row['chunk']}" if row.get("chunk") else "one vmap"
-        lines.append(f"| {row['batch']} | {row['ms_per_step']:.3f} | {row['us_per_solve']:.2f} | {how} |")
+        lines.append(f"| {row['batch']} | {row['ms_per_step']:.3f} | {row['us_per_solve']:.2f} | {row['repeats']} |")
+    lines += ["", "A receding-horizon step: the reference trajectory, one warm-started solve per environment "
+              "(fixed work: warm starts change the answer, not the time) and the shift, as one jitted batch."]
     return "\n".join(lines) + "\n"
 
 

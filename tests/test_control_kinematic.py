@@ -99,3 +99,35 @@ def test_jit_vmap_of_reference_and_distance():
     assert ref.shape == (3, 11, 5)
     d = jax.jit(jax.vmap(K.distance_to_polyline))(x0[:, :2], paths)
     np.testing.assert_allclose(np.asarray(d), [0.0, 1.0, 2.0], atol=1e-6)
+
+
+def test_rollout_jacobian_matches_jacfwd():
+    rng = np.random.default_rng(4)
+    h = 12
+    mats = K.rollout_matrices(h, DT, A)
+    with jax.enable_x64(True):
+        x0 = jnp.asarray(rng.normal(size=5))
+        v, w = jnp.asarray(rng.normal(size=h) * 10), jnp.asarray(rng.normal(size=h))
+        comps, d_v, d_w = K.rollout_jacobian(x0, v, w, mats)
+        ref = K.rollout_closed_form(x0, jnp.stack([v, w], -1), mats)
+        np.testing.assert_allclose(np.stack(comps, -1), np.asarray(ref), atol=1e-12)
+        jv = jax.jacfwd(lambda vv: jnp.stack(K.rollout_components(x0, vv, w, mats)))(v)
+        jw = jax.jacfwd(lambda ww: jnp.stack(K.rollout_components(x0, v, ww, mats)))(w)
+        np.testing.assert_allclose(np.stack(d_v), np.asarray(jv), atol=1e-12)
+        np.testing.assert_allclose(np.stack(d_w), np.asarray(jw), atol=1e-12)
+
+
+def test_windowed_distance_is_exact_around_the_nearest_segment_and_never_smaller():
+    rng = np.random.default_rng(6)
+    t = np.linspace(0.0, 3.0, 30)
+    path = jnp.asarray(np.stack([30.0 * np.cos(t), 30.0 * np.sin(t)], -1))
+    p = path[3:25] + jnp.asarray(rng.normal(size=(22, 2)))
+    seg = K.polyline_segments(path)
+    full = K.sq_distance_to_segments(p[:, 0], p[:, 1], seg)
+    j = K.nearest_segment(p[:, 0], p[:, 1], seg)
+    around = jnp.clip(j[:, None] - 2 + jnp.arange(5), 0, 28)
+    shifted = jnp.clip(j[:, None] + 3 + jnp.arange(5), 0, 28)  # misses the nearest segment
+    win = lambda idx: K.sq_distance_to_window(p[:, 0], p[:, 1], K.Segments(*(jnp.take(a, idx) for a in seg)))  # noqa: E731
+    np.testing.assert_allclose(np.asarray(win(around)), np.asarray(full), rtol=1e-6)
+    assert np.all(np.asarray(win(shifted)) >= np.asarray(full) - 1e-9)
+    assert np.any(np.asarray(win(shifted)) > np.asarray(full) + 1e-3)

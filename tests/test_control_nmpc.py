@@ -94,8 +94,7 @@ def test_unconstrained_quadratic_case_matches_least_squares():
     # omega fixed to 0 by its box keeps theta = theta_0, so the states are affine in v and the cost is a
     # convex quadratic; d_max is huge and the optimum is inside the v box: the solution is linear LS.
     cfg = SMALL.replace(omega_min_rad_s=0.0, omega_max_rad_s=0.0, d_max_mm=1e4, v_min_mm_s=-100.0, v_max_mm_s=100.0,
-                        outer_iterations=2,
-                        homotopy_rounds=0, inner_iterations=300)
+                        outer_iterations=2, homotopy_rounds=0, inner_iterations=4, starts=())
     rng = np.random.default_rng(0)
     n = 4
     paths = np.stack([np.stack([np.linspace(0, 60, 13), np.zeros(13)], -1)] * n)
@@ -150,6 +149,48 @@ def test_constraints_hold_on_random_instances_default_horizon():
     assert np.mean(d_naive > cfg.d_max_mm) > 0.3
 
 
+def test_gauss_newton_model_matches_the_residual_jacobian():
+    # The structured O(H^2) model equals J^T J (+ the AL rows) built from jax.jacfwd of the residuals.
+    cfg = SMALL
+    h = cfg.horizon
+    rng = np.random.default_rng(5)
+    path = jnp.asarray(_arc_paths(rng, 1)[0])
+    x0 = jnp.asarray(_on_path_states(rng, path[None])[0])
+    x_ref = K.reference_trajectory(x0, path, h, cfg.dt_s, cfg.v_ref_mm_s)
+    w = nmpc.cost_weights(cfg, jnp.float64)._replace(lambda_mpc=jnp.asarray(0.4),
+                                                     q=jnp.asarray([0.04, 0.03, 1e-3, 2e-3, 1.0]))
+    mats = K.rollout_matrices(h, cfg.dt_s, cfg.smoothing)
+    d = nmpc._Data(x0, jnp.asarray([20.0, 0.5]), x_ref, K.polyline_segments(path), nmpc._state_weights(cfg, w),
+                   (1 - w.lambda_mpc) * w.r, w.r)
+    d = d._replace(gram=nmpc._gram(cfg, mats, d.sw))
+    u = jnp.asarray(rng.normal(size=(h, 2)) * [10.0, 1.0])
+    mu = jnp.asarray(rng.uniform(0, 2, h - 1))
+    rho = jnp.full((h - 1,), 10.0)
+    grad, hess, metric = nmpc._gauss_newton(cfg, mats, d, u, mu, rho)
+
+    def res(flat):
+        comps = nmpc._predict(mats, d, flat.reshape(h, 2))
+        e = jnp.stack([comps[i][1:] - x_ref[1:, i] for i in range(5)], -1)
+        return jnp.concatenate([(jnp.sqrt(2 * d.sw) * e).reshape(-1),
+                                (jnp.sqrt(2 * d.rw) * (flat.reshape(h, 2) - d.u_rl)).reshape(-1)])
+
+    gfun = lambda flat: nmpc._dist_residual(cfg, d, nmpc._predict(mats, d, flat.reshape(h, 2)))  # noqa: E731
+    flat = u.reshape(-1)
+    jr, g, jg = jax.jacfwd(res)(flat), gfun(flat), jax.jacfwd(gfun)(flat)
+    active = mu + rho * g > 0
+    near = active | (g >= nmpc._G_NEAR)
+    assert 0 < int(active.sum()) < h - 1 and int(near.sum()) > int(active.sum())  # all three kinds of row
+    wn = jnp.where(near, jnp.where(active, rho, jnp.minimum(rho, cfg.near_rho)), 0.0)
+    want = jr.T @ jr + jg.T @ (wn[:, None] * jg)
+    dg = jnp.diagonal(want)
+    want = want + jnp.diag(cfg.damping * dg + 1e-9 * dg.max() + 1e-12)
+    np.testing.assert_allclose(np.asarray(hess), np.asarray(want), rtol=1e-10, atol=1e-12 * float(jnp.abs(want).max()))
+    al_grad = jax.grad(lambda f: nmpc._al(cfg, mats, d, f.reshape(h, 2), mu, rho))(flat)
+    np.testing.assert_allclose(np.asarray(grad), np.asarray(al_grad), rtol=1e-10, atol=1e-12)
+    # Gershgorin: the diagonal metric majorises the model, D - H is positive semidefinite.
+    assert float(jnp.linalg.eigvalsh(jnp.diag(metric.reshape(-1)) - hess).min()) >= -1e-9 * float(metric.max())
+
+
 def test_lambda_zero_returns_the_projected_intent():
     rng = np.random.default_rng(2)
     n = 8  # batch and path sizes shared with the warm-start test: one compiled solver
@@ -173,7 +214,7 @@ def test_lambda_zero_returns_the_projected_intent():
 
 
 def test_warm_start_lowers_the_cost_at_fixed_iterations():
-    short = SMALL.replace(outer_iterations=2, inner_iterations=4, homotopy_rounds=0, starts=())
+    short = SMALL.replace(outer_iterations=1, inner_iterations=1, homotopy_rounds=0, starts=())
     rng = np.random.default_rng(3)
     n = 8
     paths = _arc_paths(rng, n)
@@ -190,7 +231,7 @@ def test_warm_start_lowers_the_cost_at_fixed_iterations():
 
 
 def test_gradients_of_u0_match_finite_differences():
-    cfg = SMALL.replace(outer_iterations=3, inner_iterations=8, homotopy_rounds=1)
+    cfg = SMALL.replace(outer_iterations=3, inner_iterations=2, homotopy_rounds=1, homotopy_iterations=2)
     path = jnp.stack([jnp.linspace(0.0, 40.0, 11), 2.0 * jnp.sin(jnp.linspace(0.0, 2.0, 11))], -1)
     x0 = jnp.array([1.0, 0.4, 8.0, 1.0, 0.15])
     u_rl = jnp.array([18.0, 1.1])

@@ -24,6 +24,7 @@ harmless everywhere here).
 
 from __future__ import annotations
 
+import os
 from typing import NamedTuple
 
 import jax
@@ -32,6 +33,16 @@ import numpy as np
 
 STATE_DIM = 5
 CONTROL_DIM = 2
+
+def _matvec_rollout() -> bool:
+    """Matrix-vector products on CPU (XLA:CPU runs them through its dot kernels, ~6x faster than
+    the broadcast-and-reduce form there); broadcast products elsewhere, where they fuse.
+    ENDOJAX_ROLLOUT=matvec|broadcast overrides (read at trace time)."""
+    mode = os.environ.get("ENDOJAX_ROLLOUT", "")
+    if mode in ("matvec", "broadcast"):
+        return mode == "matvec"
+    return jax.default_backend() == "cpu"
+
 
 # Guards divisions by squared segment lengths (mm^2) for padded, zero-length segments.
 _TINY_MM2 = 1e-12
@@ -117,8 +128,8 @@ def rollout_matrices(horizon: int, dt_s: float, smoothing: float) -> RolloutMatr
 def rollout_components(x0: jax.Array, v: jax.Array, omega: jax.Array, mats: RolloutMatrices):
     """Closed-form rollout as five (H + 1,) arrays (x, y, vx, vy, theta).
 
-    Written as broadcast products and row sums rather than matrix products: for these tiny
-    sizes that fuses into few kernels on CPU and GPU, under vmap too.
+    Matrix-vector products on CPU, broadcast products and row sums elsewhere (see
+    :func:`_matvec_rollout`).
 
     Args:
       x0: (5,) initial state; v, omega: (H,) controls; mats: from :func:`rollout_matrices`.
@@ -129,6 +140,15 @@ def rollout_components(x0: jax.Array, v: jax.Array, omega: jax.Array, mats: Roll
     position = jnp.asarray(mats.position, dtype)
     decay = jnp.asarray(mats.decay, dtype)
     drift = jnp.asarray(mats.drift, dtype)
+    if _matvec_rollout():
+        theta = x0[4] + heading @ omega
+        cx = v * jnp.cos(theta[:-1])
+        cy = v * jnp.sin(theta[:-1])
+        vx = decay * x0[2] + velocity @ cx
+        vy = decay * x0[3] + velocity @ cy
+        px = x0[0] + drift * x0[2] + position @ cx
+        py = x0[1] + drift * x0[3] + position @ cy
+        return px, py, vx, vy, theta
     theta = x0[4] + jnp.sum(heading * omega, axis=1)
     cx = v * jnp.cos(theta[:-1])
     cy = v * jnp.sin(theta[:-1])
@@ -137,6 +157,55 @@ def rollout_components(x0: jax.Array, v: jax.Array, omega: jax.Array, mats: Roll
     px = x0[0] + drift * x0[2] + jnp.sum(position * cx, axis=1)
     py = x0[1] + drift * x0[3] + jnp.sum(position * cy, axis=1)
     return px, py, vx, vy, theta
+
+
+def rollout_jacobian(x0: jax.Array, v: jax.Array, omega: jax.Array, mats: RolloutMatrices):
+    """Closed-form rollout and its Jacobian with respect to the controls, in O(H^2).
+
+    With c_j = v_j cos(theta_j), s_j = v_j sin(theta_j) and theta_j depending on omega_a for a < j:
+    d c_j / d v_j = cos(theta_j), d c_j / d omega_a = -dt s_j [a < j] (likewise s_j with +dt c_j),
+    so d (M c) / d omega_a = -dt sum_{j > a} M[:, j] s_j: a reversed cumulative sum over j.
+
+    Args:
+      x0: (5,) initial state; v, omega: (H,) controls; mats: from :func:`rollout_matrices`.
+
+    Returns:
+      comps: five (H + 1,) arrays (x, y, vx, vy, theta) as :func:`rollout_components`;
+      d_v, d_omega: five (H + 1, H) arrays each, d comp_k / d v_j and d comp_k / d omega_j.
+    """
+    dtype = v.dtype
+    h = v.shape[0]
+    heading = jnp.asarray(mats.heading, dtype)
+    velocity = jnp.asarray(mats.velocity, dtype)
+    position = jnp.asarray(mats.position, dtype)
+    decay = jnp.asarray(mats.decay, dtype)
+    drift = jnp.asarray(mats.drift, dtype)
+    dt = float(mats.heading[1, 0])
+    theta = x0[4] + jnp.sum(heading * omega, axis=1)
+    cos, sin = jnp.cos(theta[:-1]), jnp.sin(theta[:-1])
+    cx, cy = v * cos, v * sin
+
+    later = jnp.asarray(np.arange(h)[:, None] > np.arange(h)[None, :], dtype)
+
+    def after(m):  # sum_{j > a} m[:, j] (a product: XLA:CPU lowers cumsum to a slow reduce-window)
+        return m @ later
+
+    comps = (
+        x0[0] + drift * x0[2] + jnp.sum(position * cx, axis=1),
+        x0[1] + drift * x0[3] + jnp.sum(position * cy, axis=1),
+        decay * x0[2] + jnp.sum(velocity * cx, axis=1),
+        decay * x0[3] + jnp.sum(velocity * cy, axis=1),
+        theta,
+    )
+    d_v = (position * cos, position * sin, velocity * cos, velocity * sin, jnp.zeros((h + 1, h), dtype))
+    d_w = (
+        -dt * after(position * cy),
+        dt * after(position * cx),
+        -dt * after(velocity * cy),
+        dt * after(velocity * cx),
+        heading,
+    )
+    return comps, d_v, d_w
 
 
 def rollout_closed_form(x0: jax.Array, us: jax.Array, mats: RolloutMatrices) -> jax.Array:
@@ -243,6 +312,17 @@ def sq_distance_to_segments(px: jax.Array, py: jax.Array, seg: Segments) -> jax.
     dx = apx - t * ex
     dy = apy - t * ey
     return dx * dx + dy * dy
+
+
+def sq_distance_to_window(px: jax.Array, py: jax.Array, window: Segments) -> jax.Array:
+    """d^2 in mm^2 from each point (px, py) (N,) to its own segments: ``window`` fields are (N, W)."""
+    ax, ay, ex, ey, inv = window
+    apx = px[:, None] - ax
+    apy = py[:, None] - ay
+    t = jnp.clip((apx * ex + apy * ey) * inv, 0.0, 1.0)
+    dx = apx - t * ex
+    dy = apy - t * ey
+    return jnp.min(dx * dx + dy * dy, axis=1)
 
 
 def sq_distance_to_polyline(p_xy: jax.Array, path_xy: jax.Array) -> jax.Array:

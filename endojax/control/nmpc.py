@@ -76,7 +76,7 @@ class NMPCConfig:
     kappa_max_rad_mm: float = 0.2
     eps_mm_s: float = 1.0
     d_max_mm: float = 2.0
-    d_backoff: float = 1e-3  # the solver aims at d_C <= (1 - d_backoff) d_max (AL ends slightly outside)
+    d_backoff: float = 2e-3  # the solver aims at d_C <= (1 - d_backoff) d_max (AL ends slightly outside)
     v_ref_mm_s: float = 15.0  # speed of the reference along the centreline
     lambda_mpc: float = 0.1
     q_position_per_mm2: float = 0.04
@@ -85,18 +85,24 @@ class NMPCConfig:
     terminal_weight: float = 5.0
     r_v_s2_per_mm2: float = 1.0 / 35.0**2
     r_omega_s2_per_rad2: float = 1.0 / 3.14**2
-    outer_iterations: int = 6
-    inner_iterations: int = 60
-    rho_init: float = 1.0
+    outer_iterations: int = 16
+    inner_iterations: int = 4
+    rho_init: float = 10.0
     rho_growth: float = 4.0
-    rho_max: float = 1.0e3
+    rho_max: float = 1.0e5
     multiplier_max: float = 1.0e4
     step_scale: float = 4.0  # largest step factor (1 = the Gauss-Newton Gershgorin step)
     step_growth: float = 1.25  # step factor growth after an accepted step
-    starts: tuple = ("reference",)  # extra starts besides the intent / warm start
-    homotopy_rounds: int = 2
-    homotopy_iterations: int = 120  # FISTA iterations in each opened round (0: inner_iterations)
+    starts: tuple = ("reference", "still", "retract")  # extra starts besides the intent / warm start
+    homotopy_rounds: int = 3
+    homotopy_iterations: int = 0  # iterations in each opened round (0: inner_iterations, one scan)
     scan_unroll: int = 1
+    method: str = "newton"  # "newton" (projected Gauss-Newton) or "fista"
+    line_search: tuple = (1.0, 0.5, 0.25, 0.1, 0.03)  # Newton step factors tried at once
+    gradient_steps: tuple = (0.1, 0.01)  # shorter projected-gradient steps tried alongside
+    near_rho: float = 10.0  # penalty curvature counted for inactive but near d_C terms
+    segment_window: int = 6  # centreline segments near each state searched inside an AL round (0: all)
+    damping: float = 1e-4  # Levenberg term on the Gauss-Newton diagonal (relative)
 
     def __post_init__(self):
         def bad(field, value, need):
@@ -143,6 +149,10 @@ class NMPCConfig:
         for name in self.starts:
             if name not in START_NAMES:
                 bad("starts", self.starts, f"unknown start {name!r}; choose from {START_NAMES}")
+        if self.method not in ("newton", "fista"):
+            bad("method", self.method, "choose 'newton' or 'fista'")
+        if not self.line_search or not all(t > 0 for t in self.line_search):
+            bad("line_search", self.line_search, "need positive step factors")
         if not self.step_growth >= 1.0:
             bad("step_growth", self.step_growth, "need a factor >= 1")
 
@@ -301,6 +311,19 @@ class _Data(NamedTuple):
     sw: jax.Array  # (H, 5) state weights
     rw: jax.Array  # (2,) (1 - lambda) r
     r: jax.Array  # (2,) r: the metric of the projected intent
+    gram: tuple = ()  # constant Gram matrices of the Gauss-Newton model (see _gram)
+    window: kinematic.Segments | None = None  # (H - 1, W) segments near each constrained state, or None: all
+
+
+def _gram(config: NMPCConfig, mats, sw: jax.Array) -> tuple:
+    """(H, H) matrices M^T diag(2 w) M of the position and velocity rows (x, y, vx, vy) and the
+    constant heading block of the Gauss-Newton Hessian; they depend on the weights only."""
+    dtype = sw.dtype
+    pos = jnp.asarray(mats.position[1:], dtype)
+    vel = jnp.asarray(mats.velocity[1:], dtype)
+    head = jnp.asarray(mats.heading[1:], dtype)
+    out = [m.T @ (2.0 * sw[:, i : i + 1] * m) for i, m in ((0, pos), (1, pos), (2, vel), (3, vel))]
+    return tuple(out) + (head.T @ (2.0 * sw[:, 4:5] * head),)
 
 
 def _predict(mats, d: _Data, u):
@@ -316,7 +339,10 @@ def _cost(d: _Data, comps, u):
 
 def _dist_residual(config: NMPCConfig, d: _Data, comps):
     """(H - 1,) g_k for x_2 .. x_H (see the module docstring); g <= 0 iff d_C <= d_max."""
-    d2 = kinematic.sq_distance_to_segments(comps[0][2:], comps[1][2:], d.seg)
+    if d.window is None:
+        d2 = kinematic.sq_distance_to_segments(comps[0][2:], comps[1][2:], d.seg)
+    else:
+        d2 = kinematic.sq_distance_to_window(comps[0][2:], comps[1][2:], d.window)
     dm = config.d_max_mm * (1.0 - config.d_backoff)
     delta2 = 0.25 * dm * dm
     return (jnp.sqrt(d2 + delta2) - float(np.sqrt(dm * dm + delta2))) / dm
@@ -457,6 +483,227 @@ def _run(config, mats, d: _Data, u, mu, lo, hi):
     return u, mu, mus[-1], rhos[-1], metrics[-1]
 
 
+
+# ----------------------------------------------------------------------------- projected Newton
+
+
+def _after(m: jax.Array) -> jax.Array:
+    """m @ L with L[j, a] = [j > a]: sum over the later columns, (..., H) -> (..., H).
+
+    A product with the constant triangle rather than a cumulative sum: XLA:CPU lowers cumsum to a
+    reduce-window, which was most of the Gauss-Newton model's time.
+    """
+    h = m.shape[-1]
+    later = jnp.asarray(np.arange(h)[:, None] > np.arange(h)[None, :], m.dtype)
+    return m @ later
+
+
+def _gauss_newton(config, mats, d: _Data, u, mu, rho):
+    """Gauss-Newton model of the AL function at u (H, 2): (grad (2H,), hess (2H, 2H), metric (H, 2)).
+
+    Controls are flattened as [v_0, omega_0, v_1, ...]. With c_j = v_j cos(theta_j), s_j = v_j
+    sin(theta_j), a position or velocity row block M of the rollout has Jacobians
+    d(M c)/dv = M diag(cos), d(M c)/domega = -dt M diag(s) L (and +dt M diag(c) L for the y rows),
+    L[j, a] = [j > a]. So with the constant Gram matrices G = M^T diag(2 w) M (:func:`_gram`) the
+    Hessian blocks are O(H^2) elementwise products and cumulative sums:
+
+        H_vv = cos G_x cos + sin G_y sin,   H_vw = dt (-cos G_x s + sin G_y c) L,
+        H_ww = dt^2 L^T (s G_x s + c G_y c) L    (diagonal factors written as vectors),
+
+    plus the constant heading block, 2 (1 - lambda) R on the diagonal, and for the d_C terms
+    rho grad g grad g^T where the AL term is active, and also (penalty capped at ``near_rho``) where
+    it is near (d_C >= d_max / 2): there the model expects the wall and does not propose steps that
+    run into it. ``metric``: absolute row sums of the (damped) Hessian, a diagonal majorant
+    (Gershgorin) for the projected-gradient (Cauchy) step.
+    """
+    h, dt = config.horizon, config.dt_s
+    dtype = u.dtype
+    v, w = u[:, 0], u[:, 1]
+    comps = _predict(mats, d, u)
+    cos, sin = jnp.cos(comps[4][:-1]), jnp.sin(comps[4][:-1])
+    c, s = v * cos, v * sin
+    gpx, gpy, gvx, gvy, ghead = d.gram
+    err = [comps[i][1:] - d.x_ref[1:, i] for i in range(5)]
+    pos = jnp.asarray(mats.position[1:], dtype)
+    vel = jnp.asarray(mats.velocity[1:], dtype)
+    head = jnp.asarray(mats.heading[1:], dtype)
+    # Gradient of the cost: J^T (2 w err), per block M^T (2 w err) first.
+    bx = pos.T @ (2.0 * d.sw[:, 0] * err[0]) 
+    by = pos.T @ (2.0 * d.sw[:, 1] * err[1])
+    bvx = vel.T @ (2.0 * d.sw[:, 2] * err[2])
+    bvy = vel.T @ (2.0 * d.sw[:, 3] * err[3])
+    grad_v = cos * (bx + bvx) + sin * (by + bvy) + 2.0 * d.rw[0] * (v - d.u_rl[0])
+    grad_w = dt * _after(-s * (bx + bvx) + c * (by + bvy)) + head.T @ (2.0 * d.sw[:, 4] * err[4])
+    grad_w = grad_w + 2.0 * d.rw[1] * (w - d.u_rl[1])
+    # Hessian blocks.
+    gx, gy = gpx + gvx, gpy + gvy
+    hvv = cos[:, None] * gx * cos[None, :] + sin[:, None] * gy * sin[None, :]
+    hvw = dt * _after(-cos[:, None] * gx * s[None, :] + sin[:, None] * gy * c[None, :])
+    kww = s[:, None] * gx * s[None, :] + c[:, None] * gy * c[None, :]
+    hww = dt * dt * _after(_after(kww).T).T + ghead
+    # The x and y Gram matrices are sums of the position and velocity ones: one set of products.
+    # d_C terms: g_k depends on p_k only, so its gradient is (dg/dx_k) J_x[k] + (dg/dy_k) J_y[k].
+    g, pullback = jax.vjp(lambda px, py: _dist_residual(config, d, (px, py)), comps[0], comps[1])
+    ngx, ngy = pullback(jnp.ones_like(g))  # one point per g_k: the vjp of ones is every gradient
+    ngx, ngy = ngx[2:], ngy[2:]
+    m2 = jnp.asarray(mats.position[2:], dtype)
+    jg_v = m2 * (ngx[:, None] * cos[None, :] + ngy[:, None] * sin[None, :])
+    jg_w = dt * _after(m2 * (-ngx[:, None] * s[None, :] + ngy[:, None] * c[None, :]))
+    z = mu + rho * g
+    active = z > 0
+    near = active | (g >= _G_NEAR)
+    za = jnp.where(active, z, 0.0)
+    grad_v = grad_v + jg_v.T @ za
+    grad_w = grad_w + jg_w.T @ za
+    wn = jnp.where(near, jnp.where(active, rho, jnp.minimum(rho, config.near_rho)), 0.0)
+    hvv = hvv + jg_v.T @ (wn[:, None] * jg_v)
+    hvw = hvw + jg_v.T @ (wn[:, None] * jg_w)
+    hww = hww + jg_w.T @ (wn[:, None] * jg_w)
+    hess = jnp.stack([jnp.stack([hvv, hvw], -1), jnp.stack([hvw.T, hww], -1)], 1).reshape(2 * h, 2 * h)
+    hess = hess + jnp.diag(jnp.broadcast_to(2.0 * d.rw, (h, 2)).reshape(-1))
+    grad = jnp.stack([grad_v, grad_w], -1).reshape(-1)
+    diag = jnp.diagonal(hess)
+    hess = hess + jnp.diag(config.damping * diag + 1e-9 * jnp.max(diag) + 1e-12)
+    metric = jnp.sum(jnp.abs(hess), axis=1).reshape(h, 2)
+    return grad, hess, metric
+
+
+def _active_projector(config, u, eps, lo, hi):
+    """(H, 2, 2) projector onto the directions along which u (H, 2) can move without leaving S.
+
+    Per step: the identity inside, I - n n^T on one active edge (unit normal n), 0 at a vertex.
+    Edges: the v and omega box and the two curvature lines |omega| = kappa (|v| + eps); v = 0 is not
+    an edge of the union. At v = 0 on a curvature line the step is treated as a vertex.
+    """
+    v, w = u[:, 0], u[:, 1]
+    kappa = config.kappa_max_rad_mm
+    span_v = hi[0] - lo[0]
+    span_w = hi[1] - lo[1]
+    tol_v, tol_w = 1e-5 * span_v, 1e-5 * span_w
+    lim = kappa * (jnp.abs(v) + eps)
+    sgn = jnp.sign(v)
+    one, zero = jnp.ones_like(v), jnp.zeros_like(v)
+    # (H, 6) activity and (H, 6, 2) outward normals (not normalised).
+    act = jnp.stack([v >= hi[0] - tol_v, v <= lo[0] + tol_v, w >= hi[1] - tol_w, w <= lo[1] + tol_w,
+                     w >= lim - tol_w, w <= -lim + tol_w], axis=-1)
+    nv = jnp.stack([one, -one, zero, zero, -kappa * sgn, -kappa * sgn], axis=-1)
+    nw = jnp.stack([zero, zero, one, -one, one, -one], axis=-1)
+    norm = jnp.sqrt(nv * nv + nw * nw)
+    nv, nw = nv / norm, nw / norm
+    first = jnp.arange(6) == jnp.argmax(act, axis=-1)[:, None]  # one-hot, not a gather (XLA:CPU)
+    n1v = jnp.sum(jnp.where(first, nv, 0.0), axis=-1)
+    n1w = jnp.sum(jnp.where(first, nw, 0.0), axis=-1)
+    # A vertex when two active normals point in different directions (parallel ones, like both
+    # omega bounds of a zero-width box, fix one direction only); the pinch at v = 0 counts as one.
+    cross = jnp.abs(n1v[:, None] * nw - n1w[:, None] * nv)
+    vertex = jnp.any(act & (cross > 1e-6), axis=-1) | ((v == 0.0) & (act[:, 4] | act[:, 5]))
+    any_active = jnp.any(act, axis=-1)
+    n = jnp.stack([n1v, n1w], axis=-1)
+    eye = jnp.eye(2, dtype=u.dtype)
+    p_edge = eye - n[:, :, None] * n[:, None, :]
+    return jnp.where(vertex[:, None, None], 0.0 * eye, jnp.where(any_active[:, None, None], p_edge, eye))
+
+
+def _newton_step(config, mats, d: _Data, u, mu, rho, eps, lo, hi):
+    """One projected Gauss-Newton iteration (see :func:`_run_newton`); returns (u_next, metric)."""
+    dtype = u.dtype
+    h = config.horizon
+    kappa = config.kappa_max_rad_mm
+    ts = jnp.asarray(config.line_search, dtype)
+    gs = jnp.asarray(config.gradient_steps, dtype)
+    grad, hess, metric = _gauss_newton(config, mats, d, u, mu, rho)
+    g2 = grad.reshape(h, 2)
+    u_c = project(u - g2 / metric, lo, hi, kappa, eps, metric)
+    s_c = (u_c - u).reshape(-1)
+    proj = _active_projector(config, u_c, eps, lo, hi)  # (H, 2, 2)
+    g_c = (grad + hess @ s_c).reshape(h, 2)
+    # P H P + (I - P) with the block-diagonal P, block by block (2 x 2 blocks).
+    php = jnp.einsum("kab,kbmc,mdc->kamd", proj, hess.reshape(h, 2, h, 2), proj)
+    comp = jnp.eye(2, dtype=dtype) - proj  # (H, 2, 2)
+    a = (php + jnp.einsum("kab,km->kamb", comp, jnp.eye(h, dtype=dtype))).reshape(2 * h, 2 * h)
+    rhs = -jnp.einsum("kab,kb->ka", proj, g_c).reshape(-1)
+    step = jnp.linalg.solve(a, rhs).reshape(h, 2)
+    # Newton candidates from the Cauchy point, and shorter projected-gradient steps (safeguard).
+    c_newton = project(u_c[None] + ts[:, None, None] * step[None], lo, hi, kappa, eps, metric[None])
+    c_grad = project(u[None] - gs[:, None, None] * g2[None] / metric[None], lo, hi, kappa, eps, metric[None])
+    cands = jnp.concatenate([u[None], u_c[None], c_newton, c_grad], axis=0)
+    vals = jax.vmap(lambda uu: _al(config, mats, d, uu, mu, rho))(cands)
+    vals = jnp.where(jnp.isfinite(vals), vals, jnp.inf)
+    best = jnp.arange(cands.shape[0]) == jnp.argmin(vals)
+    return jnp.sum(jnp.where(best[:, None, None], cands, 0.0), axis=0), metric
+
+
+def _with_window(config, mats, d: _Data, u) -> _Data:
+    """d with a window of ``segment_window`` segments around the nearest one of each x_2..x_H at u.
+
+    The full nearest-segment search (O(H M)) runs once per AL round; the iterations inside the round
+    measure d_C to the window only (O(H W)). A distance to fewer segments is never smaller, so the
+    window errs on the safe side; the final check of a solution uses all segments.
+    """
+    n_seg = d.seg.ax.shape[0]
+    wlen = int(config.segment_window)
+    if wlen <= 0 or wlen >= n_seg:
+        return d
+    comps = _predict(mats, d, u)
+    j = kinematic.nearest_segment(comps[0][2:], comps[1][2:], d.seg)  # (H - 1,)
+    start = jnp.clip(j - (wlen - 1) // 2, 0, n_seg - wlen)
+    idx = jax.lax.stop_gradient(start[:, None] + jnp.arange(wlen))
+    # Gathered once per round: the evaluations inside it then touch (H - 1, W) arrays only.
+    return d._replace(window=kinematic.Segments(*(jnp.take(a, idx) for a in d.seg)))
+
+
+def _run_newton(config, mats, d: _Data, u, mu, lo, hi):
+    """AL rounds of projected Gauss-Newton iterations from one start (nested ``lax.scan``).
+
+    One iteration, at u with residuals r and Jacobian J (``jax.jacfwd``), H = J^T J + damping,
+    g = J^T r:
+
+    1. Cauchy point ``u_c = P_D(u - g / D)`` with D the absolute row sums of H (Gershgorin: the
+       projected gradient step that decreases the Gauss-Newton model), P_D the exact projection in
+       the D-norm;
+    2. the constraints active at u_c fix a subspace (per step: free, along one edge, or fixed);
+       the Newton step of the model in that subspace, ``(P H P + I - P) s = -P grad m(u_c)``;
+    3. candidates u, u_c and ``P_D(u_c + t s)`` for the ``line_search`` factors t are all evaluated
+       (no sequential backtracking) and the one of lowest AL value is kept: monotone descent.
+
+    Returns (u, mu_next, mu_last, rho_last, metric_last) like :func:`_run`.
+    """
+    dtype = u.dtype
+    h = config.horizon
+    kappa = config.kappa_max_rad_mm
+    eps_schedule = [_homotopy_eps(config, r) for r in range(config.outer_iterations)]
+    def round_(carry, eps, n_inner):
+        u, mu, rho = carry
+        u = project(u, lo, hi, kappa, eps, d.r)  # the set of this round (the homotopy changes it)
+        dw = _with_window(config, mats, d, u)
+
+        def body(u, _):
+            u, _ = _newton_step(config, mats, dw, u, mu, rho, eps, lo, hi)
+            return u, None
+
+        u, _ = jax.lax.scan(body, u, None, length=n_inner, unroll=config.scan_unroll)
+        g = _dist_residual(config, d, _predict(mats, d, u))
+        mu_next = jnp.clip(mu + rho * g, 0.0, config.multiplier_max)
+        rho_next = jnp.where(g > 1e-4, jnp.minimum(rho * config.rho_growth, config.rho_max), rho)
+        return (u, mu_next, rho_next), (mu, rho)
+
+    rho = jnp.full(mu.shape, config.rho_init, dtype)
+    carry = (u, mu, rho)
+    n_h = config.homotopy_rounds
+    if n_h > 0 and config.homotopy_iterations not in (0, config.inner_iterations):
+        # Opened rounds of their own length: a second scan (and a second copy of the body to compile).
+        carry, _ = jax.lax.scan(functools.partial(round_, n_inner=config.homotopy_iterations), carry,
+                                jnp.asarray(eps_schedule[:n_h], dtype))
+        eps_schedule = eps_schedule[n_h:]
+    carry, (mus, rhos) = jax.lax.scan(functools.partial(round_, n_inner=config.inner_iterations), carry,
+                                      jnp.asarray(eps_schedule, dtype))
+    u, mu = carry[0], carry[1]
+    mu_last, rho_last = mus[-1], rhos[-1]
+    # Metric of the last subproblem at the solution (for the stationarity diagnostic).
+    _, _, metric = _gauss_newton(config, mats, d, u, mu_last, rho_last)
+    return u, mu, mu_last, rho_last, metric
+
+
 def solve(
     config: NMPCConfig,
     x0: jax.Array,
@@ -502,6 +749,7 @@ def solve(
         rw=(1.0 - w.lambda_mpc) * w.r,
         r=w.r,
     )
+    d = d._replace(gram=_gram(config, mats, d.sw))
     r_metric = jnp.broadcast_to(w.r, (h, 2))
 
     warm = cold_start(config, dtype) if warm is None else warm
@@ -513,7 +761,8 @@ def solve(
     u0 = project(jnp.stack(starts), lo, hi, kappa, eps, r_metric)
     mu0 = jnp.broadcast_to(mu0, (len(starts), h - 1))
 
-    run = jax.vmap(lambda uu, mm: _run(config, mats, d, uu, mm, lo, hi))
+    runner = _run_newton if config.method == "newton" else _run
+    run = jax.vmap(lambda uu, mm: runner(config, mats, d, uu, mm, lo, hi))
     u_all, mu_all, last_mu, last_rho, metric = run(u0, mu0)
 
     def evaluate(uu):
