@@ -22,8 +22,8 @@ it exists). A short `--env-segments` wire keeps the MJX compile short and makes 
 bound: the physics step gets dearer with every segment, the render (21-point wire in `cached`) not.
 
     python experiments/bench_fluoro.py --out benchmarks/                              # CPU defaults
-    python experiments/bench_fluoro.py --batches 4096 --modes cached,wire,detect,obs,env --env-segments 4 \
-        --out benchmarks/                                                             # GPU, render vs env step
+    python experiments/bench_fluoro.py --batches 4096 --px 128,64 --modes cached,wire,detect,obs,env \
+        --env-segments 4 --out benchmarks/                                            # GPU, render vs env step
     python experiments/bench_fluoro.py --batches 4096 --modes full --full-max-batch 4096   # try full at 4096
 
 Writes benchmarks/fluoro_<device>.json (one record per mode and batch: device, mode, batch, px,
@@ -109,7 +109,7 @@ def env_step_s(bench_dir: Path, device: str, batch: int) -> float | None:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batches", default="16,64", help="comma-separated batch sizes (GPU: 256,1024,4096)")
-    ap.add_argument("--px", type=int, default=128)
+    ap.add_argument("--px", default="128", help="frame sizes, comma-separated (e.g. 128,64)")
     ap.add_argument("--anatomies", type=int, default=8, help="anatomies in the bank")
     ap.add_argument("--wire-points", type=int, default=21, help="polyline points (the default wire has 21)")
     ap.add_argument("--modes", default="cached,full,wire,detect")
@@ -132,25 +132,29 @@ def main(argv=None):
         args.full_max_batch = 16 if jax.devices()[0].platform == "cpu" else 1024
     modes = args.modes.split(",")
     dev = device_name()
-    cfg = fluoro.FluoroConfig(height_px=args.px, width_px=args.px)
+    pxs = [int(x) for x in str(args.px).split(",")]
     rot = projection.rotation(0.0, 0.0)
     bank = make_bank(random_configs(args.anatomies, seed=0))
     n_body = max(2, args.wire_points - 7)
     wconf = wire_shapes.WireShapeConfig(n_body=n_body, n_hook=args.wire_points - 1 - n_body)
+    channels = tuple(int(c) for c in args.channels.split(","))
 
     records = []
-    lumen_fn = jax.jit(lambda b: fluoro.lumen_bank(b, rot, cfg))
-    c_s, call_s = time_call(lumen_fn, (bank,), max(1, args.reps // 2))
-    lumens = lumen_fn(bank)
-    records.append({"device": dev, "mode": "lumen_bank", "batch": args.anatomies, "px": args.px,
-                    "compile_s": c_s, "call_s": call_s, "per_anatomy_s": call_s / args.anatomies,
-                    "peak_memory_bytes": peak_memory_bytes()})
-    print(f"[lumen_bank] {args.anatomies} anatomies: {call_s:.3f} s ({call_s / args.anatomies * 1e3:.1f} ms each)")
+    per_px = {}  # px -> (FluoroConfig, lumen maps of the bank, detector config, detector params)
+    for px in pxs:
+        cfg = fluoro.FluoroConfig(height_px=px, width_px=px)
+        lumen_fn = jax.jit(lambda b, cfg=cfg: fluoro.lumen_bank(b, rot, cfg))
+        c_s, call_s = time_call(lumen_fn, (bank,), max(1, args.reps // 2))
+        records.append({"device": dev, "mode": "lumen_bank", "batch": args.anatomies, "px": px,
+                        "compile_s": c_s, "call_s": call_s, "per_anatomy_s": call_s / args.anatomies,
+                        "peak_memory_bytes": peak_memory_bytes()})
+        print(f"[lumen_bank] {px} px, {args.anatomies} anatomies: {call_s:.3f} s "
+              f"({call_s / args.anatomies * 1e3:.1f} ms each)")
+        dconf = det.DetectorConfig(channels=channels, fluoro=cfg)
+        per_px[px] = (cfg, lumen_fn(bank), dconf, det.init_params(dconf, jax.random.PRNGKey(0)))
 
-    dconf = det.DetectorConfig(channels=tuple(int(c) for c in args.channels.split(",")), fluoro=cfg)
-    det_params = det.init_params(dconf, jax.random.PRNGKey(0))
-
-    env = wrapper = None
+    env = None
+    wrappers = {}
     if {"obs", "env"} & set(modes):
         from endojax.anatomy.arch import default_arch
         from endojax.env import image_obs
@@ -158,7 +162,8 @@ def main(argv=None):
 
         n_tip = max(2, round(0.4 * args.env_segments))
         env = make_env(default_arch(), n_body=args.env_segments - n_tip, n_tip=n_tip)
-        wrapper = image_obs.ImageObservationWrapper(env, image_obs.ImageObsConfig(fluoro=cfg))
+        wrappers = {px: image_obs.ImageObservationWrapper(env, image_obs.ImageObsConfig(fluoro=per_px[px][0]))
+                    for px in pxs}
     env_info = ({"env_segments": env.wire.n_segments, "env_substeps": env.substeps} if env is not None else {})
     out = Path(args.out)
 
@@ -169,37 +174,50 @@ def main(argv=None):
         wires = jax.jit(jax.vmap(lambda i, k: wire_shapes.sample_wire(vessel.index_tree(bank, i), 3, k, wconf)))(
             idx, jax.random.split(k_w, b))
         keys = jax.random.split(k_r, b)
-        fns = {
-            "cached": lambda: (jax.jit(jax.vmap(lambda i, w, k: fluoro.render_with_lumen(lumens[i], w, rot, cfg, k))),
-                               (idx, wires, keys)),
-            "full": lambda: (jax.jit(jax.vmap(lambda i, w, k: fluoro.render(vessel.index_tree(bank, i), w, rot, cfg, k))),
-                             (idx, wires, keys)),
-            "wire": lambda: (jax.jit(jax.vmap(lambda w: fluoro.wire_path_length(w, rot, cfg))), (wires,)),
-            "detect": lambda: (jax.jit(lambda im: det.detect(det_params, im, dconf)),
-                               (jnp.zeros((b,) + cfg.shape, jnp.float32),)),
-        }
-        if wrapper is not None:
+        states = actions = None
+        if env is not None:
             t0 = time.perf_counter()
-            states = jax.block_until_ready(jax.jit(jax.vmap(wrapper.reset))(jax.random.split(k_a, b)))
+            # (the render reads the physics state, anatomy and texture key, not the frame size: one reset serves all)
+            states = jax.block_until_ready(jax.jit(jax.vmap(wrappers[pxs[0]].reset))(jax.random.split(k_a, b)))
             print(f"[env] batch {b}: reset (with render) compiled and run in {time.perf_counter() - t0:.1f} s", flush=True)
             actions = jax.random.uniform(k_w, (b, 2), minval=-1.0, maxval=1.0)
-            fns["obs"] = lambda: (jax.jit(jax.vmap(wrapper.render)), (states, keys))
-            fns["env"] = lambda: (jax.jit(jax.vmap(env.step)), (states, actions))
-        for mode in modes:
-            if mode not in fns:
-                raise SystemExit(f"unknown mode {mode!r}; choose from {sorted(fns)} (obs, env: the navigation env)")
-            if mode == "full" and b > args.full_max_batch:
-                print(f"[{mode}] batch {b}: skipped (> --full-max-batch {args.full_max_batch})")
-                continue
-            fn, fargs = fns[mode]()
-            rec = {"device": dev, "mode": mode, "batch": b, "px": args.px,
+        jobs = []  # (mode, px, thunk -> (jitted fn, args)); the env step last: its compile is the longest
+        for px in pxs:
+            cfg, lumens, dconf, det_params = per_px[px]
+            fns = {
+                "cached": lambda cfg=cfg, lumens=lumens: (
+                    jax.jit(jax.vmap(lambda i, w, k: fluoro.render_with_lumen(lumens[i], w, rot, cfg, k))),
+                    (idx, wires, keys)),
+                "full": lambda cfg=cfg: (
+                    jax.jit(jax.vmap(lambda i, w, k: fluoro.render(vessel.index_tree(bank, i), w, rot, cfg, k))),
+                    (idx, wires, keys)),
+                "wire": lambda cfg=cfg: (jax.jit(jax.vmap(lambda w: fluoro.wire_path_length(w, rot, cfg))), (wires,)),
+                "detect": lambda cfg=cfg, dconf=dconf, det_params=det_params: (
+                    jax.jit(lambda im: det.detect(det_params, im, dconf)), (jnp.zeros((b,) + cfg.shape, jnp.float32),)),
+            }
+            if env is not None:
+                fns["obs"] = lambda px=px: (jax.jit(jax.vmap(wrappers[px].render)), (states, keys))
+            for mode in modes:
+                if mode == "env":
+                    continue
+                if mode not in fns:
+                    raise SystemExit(f"unknown mode {mode!r}; choose from {sorted(fns) + ['env']}")
+                if mode == "full" and b > args.full_max_batch:
+                    print(f"[{mode}] batch {b}: skipped (> --full-max-batch {args.full_max_batch})")
+                    continue
+                jobs.append((mode, px, fns[mode]))
+        if "env" in modes:
+            jobs.append(("env", None, lambda: (jax.jit(jax.vmap(env.step)), (states, actions))))
+        for mode, px, thunk in jobs:
+            fn, fargs = thunk()
+            rec = {"device": dev, "mode": mode, "batch": b, "px": px,
                    "wire_points": (env.wire.n_segments + 1) if mode in ("obs", "env") else args.wire_points,
                    **(env_info if mode in ("obs", "env") else {})}
             try:
                 c_s, call_s = time_call(fn, fargs, args.reps)
                 rec.update(compile_s=c_s, call_s=call_s, frames_per_s=b / call_s, peak_memory_bytes=peak_memory_bytes())
-                print(f"[{mode}] batch {b}: {call_s * 1e3:.2f} ms/call, {b / call_s:.0f} per s (compile {c_s:.1f} s)",
-                      flush=True)
+                print(f"[{mode}] batch {b}" + (f", {px} px" if px else "") +
+                      f": {call_s * 1e3:.2f} ms/call, {b / call_s:.0f} per s (compile {c_s:.1f} s)", flush=True)
             except Exception as e:  # noqa: BLE001 - an out-of-memory batch is a result, not a crash
                 rec["error"] = f"{type(e).__name__}: {str(e)[:300]}"
                 print(f"[{mode}] batch {b}: {rec['error']}")
@@ -233,25 +251,25 @@ def write(out: Path, dev: str, args, records: list, external: dict, final: bool 
     env_rec = next((r for r in records if r["mode"] == "env"), None)
     md = [f"# Synthetic fluoroscopy on {dev}", "",
           f"`python experiments/bench_fluoro.py {args.argv}` (jax {jax.__version__}); "
-          f"{args.px} x {args.px} frames, {args.wire_points}-point wires in cached/full/wire (the default "
+          f"square frames of {args.px} px, {args.wire_points}-point wires in cached/full/wire (the default "
           f"20-segment env wire), a bank of {args.anatomies} arches"
           + (f"; obs and env: the default arch with a {env_rec['env_segments']}-segment wire, "
              f"{env_rec['env_substeps']} physics substeps per env step" if env_rec else "") + ".", "",
-          "| mode | batch | ms / call | per s | compile (s) | % of env step (here) | % of env step (given) |",
-          "|---|---|---|---|---|---|---|"]
+          "| mode | px | batch | ms / call | per s | compile (s) | % of env step (here) | % of env step (given) |",
+          "|---|---|---|---|---|---|---|---|"]
     for r in records:
         if r["mode"] == "lumen_bank":
             continue
         if "error" in r:
-            md.append(f"| {r['mode']} | {r['batch']} | {r['error'][:60]} | | | | |")
+            md.append(f"| {r['mode']} | {r['px'] or '-'} | {r['batch']} | {r['error'][:60]} | | | | |")
             continue
         frac = f"{100 * r['fraction_of_env_step']:.1f}" if "fraction_of_env_step" in r else "n/a"
         ext = (f"{100 * r['fraction_of_external_env_step']:.1f} (of {1e3 * r['external_env_step_s']:.1f} ms)"
                if "fraction_of_external_env_step" in r else "n/a")
-        md.append(f"| {r['mode']} | {r['batch']} | {r['call_s'] * 1e3:.2f} | {r['frames_per_s']:.0f} | "
+        md.append(f"| {r['mode']} | {r['px'] or '-'} | {r['batch']} | {r['call_s'] * 1e3:.2f} | {r['frames_per_s']:.0f} | "
                   f"{r['compile_s']:.1f} | {frac} | {ext} |")
-    lb = records[0]
-    md += ["", f"Lumen maps (once per bank and C-arm view): {lb['per_anatomy_s'] * 1e3:.1f} ms per anatomy.", "",
+    lbs = ", ".join(f"{r['per_anatomy_s'] * 1e3:.1f} ms at {r['px']} px" for r in records if r["mode"] == "lumen_bank")
+    md += ["", f"Lumen maps (once per bank and C-arm view), per anatomy: {lbs}.", "",
            "`cached`: a frame from a precomputed lumen (the per-step render); `obs`: what the image-observation "
            "wrapper adds to an env step (wire polyline from the physics state + render); `env`: "
            "`NavigationEnv.step` alone; `detect`: the tip detector (random weights).", ""]
