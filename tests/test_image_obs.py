@@ -139,6 +139,7 @@ def test_trainer_updates_on_image_observations(clean_env, tmp_path):
     # the replay holds the rendered frames (pixels in [0, 1], varying), unnormalised statistics for them
     obs = np.asarray(state.replay.data["obs"][: int(state.replay.size)])
     frames = obs[..., 16:]
+    assert np.all(np.isfinite(obs))  # (random-action collection: no NaN reaches a frame)
     assert frames.min() >= 0.0 and frames.max() <= 1.0 and frames.std() > 0.01
     np.testing.assert_allclose(np.asarray(state.obs_norm.mean[16:]), 0.0)
     np.testing.assert_allclose(np.asarray(state.obs_norm.std[16:]), 1.0, rtol=1e-6)
