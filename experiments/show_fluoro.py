@@ -9,6 +9,13 @@ simulated wire polyline (`env.physics.readout(...).points_mm`).
     python experiments/show_fluoro.py --detector results/tip_detector/quick --target lcca
     python experiments/show_fluoro.py --env --frames 6 --steps-between 3
 
+With `--eval-envs N` it instead measures the detector inside the image-observation environment
+(`endojax.env.image_obs`, `tip="detector"`): N environments, `--eval-steps` random-action steps with
+auto-reset, the detection on every rendered frame against the simulated tip
+(`info["tip_state"][:2]`), and writes benchmarks/tip_detector_env_<device>.json/.md (`--record`):
+
+    python experiments/show_fluoro.py --detector results/tip_detector/cpu128 --eval-envs 16 --eval-steps 30
+
 The true tip is a green circle, the detection a red cross (solid when its confidence is at least
 `--threshold`, faint otherwise), with the error in mm. Without a trained detector (`--detector`
 directory from experiments/train_tip_detector.py; default results/tip_detector/quick if present)
@@ -19,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
 
 import jax
@@ -64,6 +72,79 @@ def env_wires(tree, target_name: str, n: int, steps_between: int, seed: int):
     return np.stack(out), env.rot
 
 
+def eval_env(args, tree) -> dict:
+    """Detection error [mm] on frames of the image-observation env (random actions, auto-reset)."""
+    import json
+    import time
+
+    from endojax.env import image_obs
+    from experiments_common import device_name, device_slug
+
+    t0 = time.time()
+    params, dconf = det.load_detector(args.detector)
+    n_tip = max(2, round(0.4 * args.segments))
+    env = image_obs.make_env(tree, observation="image", detector=(params, dconf),
+                             image=image_obs.ImageObsConfig(fluoro=dconf.fluoro, tip="detector",
+                                                            conf_threshold=args.threshold),
+                             targets=(args.target,), n_body=args.segments - n_tip, n_tip=n_tip)
+    n = args.eval_envs
+    reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+    state = reset(jax.random.split(jax.random.PRNGKey(args.wire_seed), n))
+    rng = np.random.default_rng(args.wire_seed)
+    rows = []  # (raw error, tracked error, confidence, true tip in view) per env and frame
+    for t in range(args.eval_steps + 1):
+        true_uv = np.asarray(state.info["tip_state"][:, :2])
+        vis = np.asarray(fluoro.in_frame(fluoro.uv_to_pixel(jnp.asarray(true_uv), dconf.fluoro), dconf.fluoro))
+        raw = np.linalg.norm(np.asarray(state.info["tip_detect_uv"]) - true_uv, axis=-1)
+        tracked = np.linalg.norm(np.asarray(state.info["tip_track_uv"]) - true_uv, axis=-1)
+        rows.append(np.stack([raw, tracked, np.asarray(state.info["tip_confidence"]), vis], -1))
+        if t == args.eval_steps:
+            break
+        a = rng.uniform(-1.0, 1.0, (n, 2))
+        a[:, 0] = np.abs(a[:, 0]) * 0.8 + 0.2  # mostly forward, as in bench_env
+        nxt = step(state, jnp.asarray(a, jnp.float32))
+        done = np.asarray(nxt.done) > 0.5
+        if done.any():
+            fresh = reset(jax.random.split(jax.random.PRNGKey(args.wire_seed + 1000 + t), n))
+            nxt = jax.tree_util.tree_map(
+                lambda f, x: jnp.where(jnp.asarray(done).reshape((-1,) + (1,) * (x.ndim - 1)), f, x), fresh, nxt)
+        state = nxt
+    r = np.concatenate(rows)
+    vis = r[:, 3] > 0.5
+    raw, tracked, conf = r[vis, 0], r[vis, 1], r[vis, 2]
+    dev = device_name()
+    rec = {
+        "benchmark": "tip_detector_env", "device": dev, "jax": jax.__version__,
+        "command": "python experiments/show_fluoro.py " + " ".join(args.argv),
+        "detector": args.detector, "anatomy": tree.name, "target": args.target, "wire_segments": env.env.wire.n_segments,
+        "envs": n, "steps": args.eval_steps, "frames": int(len(r)), "visible_frames": int(vis.sum()),
+        "frame_px": list(dconf.fluoro.shape), "pixel_mm": dconf.fluoro.pixel_mm, "threshold": args.threshold,
+        "median_error_mm": float(np.median(raw)), "mean_error_mm": float(np.mean(raw)),
+        "p90_error_mm": float(np.percentile(raw, 90)), "within_1mm": float(np.mean(raw < 1.0)),
+        "accepted_fraction": float(np.mean(conf >= args.threshold)),
+        "median_tracked_error_mm": float(np.median(tracked)), "p90_tracked_error_mm": float(np.percentile(tracked, 90)),
+        "wall_s": time.time() - t0,
+    }
+    out = Path(args.record)
+    out.mkdir(parents=True, exist_ok=True)
+    stem = out / f"tip_detector_env_{device_slug(dev)}"
+    stem.with_suffix(".json").write_text(json.dumps(rec, indent=2))
+    md = [f"# Tip detector in the image-observation env on {dev}", "", f"`{rec['command']}` (jax {rec['jax']}).", "",
+          f"Detector `{rec['detector']}` on {rec['frame_px'][0]} x {rec['frame_px'][1]} frames ({rec['pixel_mm']:.2f} mm/px) "
+          f"rendered by `env.image_obs` from the simulated wire ({rec['wire_segments']} segments) in {rec['anatomy']} "
+          f"(type {args.type}, seed {args.seed}, target {rec['target']}), {n} environments x {args.eval_steps} "
+          "random-action steps (mostly forward) with auto-reset; error against the simulated tip `info['tip_state'][:2]`.", "",
+          "| visible frames | median error (mm) | mean (mm) | p90 (mm) | within 1 mm | accepted (conf >= "
+          f"{args.threshold}) | median after tracking (mm) | p90 after tracking (mm) |", "|---|---|---|---|---|---|---|---|",
+          f"| {rec['visible_frames']} / {rec['frames']} | {rec['median_error_mm']:.2f} | {rec['mean_error_mm']:.2f} | "
+          f"{rec['p90_error_mm']:.2f} | {100 * rec['within_1mm']:.0f}% | {100 * rec['accepted_fraction']:.0f}% | "
+          f"{rec['median_tracked_error_mm']:.2f} | {rec['p90_tracked_error_mm']:.2f} |", ""]
+    stem.with_suffix(".md").write_text("\n".join(md))
+    print(json.dumps(rec, indent=1))
+    print(f"wrote {stem}.json and {stem}.md")
+    return rec
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--type", default="I", choices=ARCH_TYPES)
@@ -79,9 +160,18 @@ def main(argv=None):
     ap.add_argument("--steps-between", type=int, default=4, help="env steps between frames (--env)")
     ap.add_argument("--wire-seed", type=int, default=1)
     ap.add_argument("--out", default="results/show_fluoro/strip.png")
+    ap.add_argument("--eval-envs", type=int, default=0, help="measure the detector in N image-obs envs instead")
+    ap.add_argument("--eval-steps", type=int, default=30, help="random-action steps per env (--eval-envs)")
+    ap.add_argument("--segments", type=int, default=10, help="wire segments (--eval-envs; the default env has 20)")
+    ap.add_argument("--record", default="benchmarks/", help="where --eval-envs writes its record")
     args = ap.parse_args(argv)
+    args.argv = sys.argv[1:] if argv is None else list(argv)
 
     tree = make_arch(ArchConfig(arch_type=args.type, seed=args.seed))
+    if args.eval_envs:
+        if not args.detector:
+            raise SystemExit("--eval-envs needs --detector DIR (experiments/train_tip_detector.py)")
+        return eval_env(args, tree)
     target = tree.target_index(args.target)
     det_dir = args.detector or ("results/tip_detector/quick" if Path("results/tip_detector/quick").exists() else None)
     params = dconf = None

@@ -100,6 +100,8 @@ def test_detector_tip_vector_and_fallback(clean_env):
     s_info = {**s.info, "tip_track_valid": jnp.ones(())}
     obs, info = jax.jit(lambda st, inf, f: env._observe(st, inf, f, first=False))(s, s_info, frame)
     np.testing.assert_allclose(np.asarray(info["tip_track_uv"]), first, atol=1e-6)
+    moved, _ = det.detect(params, frame, dconf)
+    np.testing.assert_allclose(np.asarray(info["tip_detect_uv"]), np.asarray(moved), atol=1e-4)  # the raw detection
     # threshold 0: every detection is taken
     env0 = image_obs.ImageObservationWrapper(
         env.env, image_obs.ImageObsConfig(fluoro=CLEAN, tip="detector", conf_threshold=0.0), detector=(params, dconf))

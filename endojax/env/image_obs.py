@@ -25,8 +25,9 @@ frame, which its networks encode with a CNN (`f_img`). The vector part depends o
 
 `state.info` gains `render_key` (the episode's tissue-texture key: the patient's texture stays
 fixed over an episode, only the noise changes per frame) and `render_rng` (the per-frame noise
-key, split every step); with `tip="detector"` also `tip_track_uv` (2,) [mm], `tip_track_valid`
-(1.0 once a confident detection was seen) and `tip_confidence`. Everything else of the env
+key, split every step); with `tip="detector"` also `tip_detect_uv` (2,) [mm] (this frame's
+detection), `tip_track_uv` (2,) [mm] (after the tracking rule), `tip_track_valid` (1.0 once a
+confident detection was seen) and `tip_confidence`. Everything else of the env
 (reward, done, metrics, `info["tip_state"]` etc.) is unchanged.
 
 The wire polyline is read from `info["wire_points_mm"]` if the environment provides it, else it is
@@ -165,11 +166,12 @@ class ImageObservationWrapper(Wrapper):
             from endojax.perception import detector as det
 
             params, dconf = self.detector
-            pos, conf = det.detect(params, frame, dconf)
+            det_pos, conf = det.detect(params, frame, dconf)
             prev_valid = jnp.zeros((), bool) if first else info["tip_track_valid"] > 0.5
-            prev_pos = pos if first else info["tip_track_uv"]
-            pos, valid = det.track(prev_pos, prev_valid, pos, conf, self.image_config.conf_threshold)
-            info = {**info, "tip_track_uv": pos, "tip_track_valid": valid.astype(jnp.float32), "tip_confidence": conf}
+            prev_pos = det_pos if first else info["tip_track_uv"]
+            pos, valid = det.track(prev_pos, prev_valid, det_pos, conf, self.image_config.conf_threshold)
+            info = {**info, "tip_detect_uv": det_pos, "tip_track_uv": pos, "tip_track_valid": valid.astype(jnp.float32),
+                    "tip_confidence": conf}
             env = self.env
             tree = env.anatomy(info["anatomy"])
             origin = info["origin_uv"]
