@@ -495,9 +495,13 @@ def main(argv=None):
             "ipopt_ms_three_starts_median": 1e3 * float(np.median(ip["seconds"].sum(0))),
             "ipopt_max_violation": {"box": float(box_i[ok].max()), "curvature_rad_s": float(curv_i[ok].max()),
                                     "d_c_mm": float(dc_i[ok].max())},
+            # A failed start counts as an infinite gap (it is in the percentiles, not averaged).
             "ipopt_single_start_cost_gap_vs_best": {
-                name: {"median": float(np.median(cost_gap(ip["j_all"][s][ok], j_ref[ok]))),
-                       "p95": float(np.percentile(cost_gap(ip["j_all"][s][ok], j_ref[ok]), 95))}
+                name: {"median": float(np.median(np.where(np.isfinite(ip["j_all"][s][ok]),
+                                                          cost_gap(ip["j_all"][s][ok], j_ref[ok]), np.inf))),
+                       "p95": float(np.percentile(np.where(np.isfinite(ip["j_all"][s][ok]),
+                                                           cost_gap(ip["j_all"][s][ok], j_ref[ok]), np.inf), 95)),
+                       "failed": int(np.sum(~np.isfinite(ip["j_all"][s][ok])))}
                 for s, name in enumerate(("intent", "zero", "centreline"))},
         })
         os.makedirs(args.out, exist_ok=True)
@@ -532,12 +536,14 @@ def main(argv=None):
         sel = tile(inst, b)
         xs, w = device_args(sel, config)
         fb = f if b == big else step_fn(config)
-        sol, warm = fb(*xs, cold_batch(config, b), w)  # a previous step's solution to warm-start from
-        first, sec, n_rep = time_batch(fb, (*xs, warm, w), args.time_budget)
+        t0 = time.perf_counter()
+        sol, warm = jax.block_until_ready(fb(*xs, cold_batch(config, b), w))  # a previous step to warm-start from
+        first = time.perf_counter() - t0
+        _, sec, n_rep = time_batch(fb, (*xs, warm, w), args.time_budget)
         rows.append({"batch": int(b), "ms_per_step": 1e3 * sec, "us_per_solve": 1e6 * sec / b,
-                     "first_call_s": first, "repeats": n_rep})
+                     "compile_and_first_call_s": first, "repeats": n_rep})
         print(f"  batch {b:5d}: {1e3 * sec:10.3f} ms per step, {1e6 * sec / b:9.2f} us per solve "
-              f"({n_rep} repeats; first call {first:.1f} s)", flush=True)
+              f"({n_rep} repeats; compile + first call {first:.1f} s)", flush=True)
     result["batches"] = rows
     result["load_average_at_end"] = list(os.getloadavg())
     result["wall_s"] = time.time() - t_start
@@ -595,7 +601,7 @@ def markdown(r) -> str:
                 f"IPOPT reference: the best feasible of 3 IPOPT solves per instance (from the projected intent, "
                 f"u = 0, the centreline-following controls); statuses {r['ipopt_status_counts']}; best start "
                 f"{r['ipopt_best_start_counts']}. A single IPOPT start against that best: "
-                + ", ".join(f"{k} median {v['median']:.1e} / p95 {v['p95']:.2f}"
+                + ", ".join(f"{k} median {v['median']:.1e} / p95 {v['p95']:.2f} ({v['failed']} failed)"
                             for k, v in r["ipopt_single_start_cost_gap_vs_best"].items())
                 + f". IPOPT time per solve: median {r['ipopt_ms_per_solve']:.1f} ms (from the intent "
                 f"{r['ipopt_ms_per_solve_from_intent']:.1f} ms), p95 {r['ipopt_ms_p95']:.1f} ms, three starts "

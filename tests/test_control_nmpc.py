@@ -163,8 +163,9 @@ def test_gauss_newton_model_matches_the_residual_jacobian():
     d = nmpc._Data(x0, jnp.asarray([20.0, 0.5]), x_ref, K.polyline_segments(path), nmpc._state_weights(cfg, w),
                    (1 - w.lambda_mpc) * w.r, w.r)
     d = d._replace(gram=nmpc._gram(cfg, mats, d.sw))
-    u = jnp.asarray(rng.normal(size=(h, 2)) * [10.0, 1.0])
-    mu = jnp.asarray(rng.uniform(0, 2, h - 1))
+    # Around the centreline-following controls, so that the tip leaves the tube late in the horizon.
+    u = nmpc.reference_controls(cfg, x0, x_ref) + jnp.asarray(rng.normal(size=(h, 2)) * [3.0, 0.3])
+    mu = jnp.where(jnp.arange(h - 1) % 2 == 0, 3.0, 0.0)
     rho = jnp.full((h - 1,), 10.0)
     grad, hess, metric = nmpc._gauss_newton(cfg, mats, d, u, mu, rho)
 
@@ -231,7 +232,7 @@ def test_warm_start_lowers_the_cost_at_fixed_iterations():
 
 
 def test_gradients_of_u0_match_finite_differences():
-    cfg = SMALL.replace(outer_iterations=3, inner_iterations=2, homotopy_rounds=1, homotopy_iterations=2)
+    cfg = SMALL.replace(outer_iterations=3, inner_iterations=2, homotopy_rounds=1)
     path = jnp.stack([jnp.linspace(0.0, 40.0, 11), 2.0 * jnp.sin(jnp.linspace(0.0, 2.0, 11))], -1)
     x0 = jnp.array([1.0, 0.4, 8.0, 1.0, 0.15])
     u_rl = jnp.array([18.0, 1.1])

@@ -1,4 +1,4 @@
-"""Differentiable batched NMPC for the guidewire tip: accelerated projected gradient in ``lax.scan``.
+"""Differentiable batched NMPC for the guidewire tip: projected Gauss-Newton in ``lax.scan``.
 
 Problem (single shooting over u = u_0 .. u_{H-1}, states from :mod:`endojax.control.kinematic`):
 
@@ -13,28 +13,32 @@ intent projected onto the admissible set in the R-norm. The x_0 term is constant
 x_1 = f(x_0, u_0) does not depend on u (position integrates the *previous* velocity), so d_C is
 constrained from k = 2, the first state the controls can move.
 
-Solver (fixed work, so it jits, vmaps and differentiates):
+Solver (fixed work, so it jits, vmaps and differentiates; ``method="newton"``, the default):
 
-* control constraints by exact projection (:func:`~endojax.control.projection.project`) in the
-  diagonal metric ``D`` of the preconditioner;
-* ``outer_iterations`` augmented-Lagrangian (PHR) rounds for d_C, with
-  ``g_k = (sqrt(d_C(x_k)^2 + delta^2) - sqrt(d_max^2 + delta^2)) / d_max``, delta = d_max / 2 (the same
-  set as d_C <= d_max, but smooth and Lipschitz), the term
-  ``(1 / (2 rho)) sum_k (max(0, mu_k + rho g_k)^2 - mu_k^2)``, and after each round the update
-  ``mu_k <- clip(mu_k + rho g_k, 0, multiplier_max)``, ``rho <- min(rho * rho_growth, rho_max)``;
-* in each round ``inner_iterations`` of FISTA with adaptive restart (O'Donoghue & Candes),
-  gradients by ``jax.grad`` of the single-shooting AL function;
-* metric ``D``: an upper bound of the absolute row sums of the Gauss-Newton Hessian at the start
-  of the round (closed form from the rollout matrices), so the Gauss-Newton model has Lipschitz
-  constant <= 1 in the D-norm (Gershgorin). The step factor ``alpha`` (<= ``step_scale``) is
-  adapted by a sufficient-decrease test (one extra cost evaluation per iteration): a failed step
-  is rejected, alpha halves and momentum restarts; an accepted step grows alpha by
-  ``step_growth``. This covers the curvature Gauss-Newton leaves out;
-* multi-start (``multi_start``): the solve runs from the intent (or the warm start) and from the
-  centreline-following controls of the reference at once and keeps the better result (feasible
-  first, then lower cost). The cost is non-convex (heading), and from an intent that turns away
-  from the path the penalty can otherwise settle into a tight circle;
+* d_C by ``outer_iterations`` augmented-Lagrangian (PHR) rounds, with
+  ``g_k = (sqrt(d_C(x_k)^2 + delta^2) - sqrt(d_m^2 + delta^2)) / d_m``, d_m = (1 - d_backoff) d_max,
+  delta = d_m / 2 (the set d_C <= d_m, but smooth), the term
+  ``(1 / (2 rho)) sum_k (max(0, mu_k + rho g_k)^2 - mu_k^2)``, and after each round
+  ``mu_k <- clip(mu_k + rho_k g_k, 0, multiplier_max)`` and ``rho_k <- min(rho_growth rho_k, rho_max)``
+  where g_k > 1e-4 (per-constraint penalties);
+* in each round ``inner_iterations`` projected Gauss-Newton iterations (:func:`_run_newton`): an
+  O(H^2) closed-form Gauss-Newton model (:func:`_gauss_newton`), a projected-gradient Cauchy point
+  in the model's Gershgorin diagonal, a Newton step in the subspace left free by the control
+  constraints active there (per step: free, along one edge, fixed), and a parallel line search
+  over a few step lengths (all candidates evaluated at once, the lowest AL value kept: monotone);
+* control constraints exact at every iterate by projection
+  (:func:`~endojax.control.projection.project`, in the diagonal metric);
+* eps homotopy (``homotopy_rounds``): the first rounds use a control set whose pinch at v = 0 is
+  opened (see :func:`_homotopy_eps`), so v_k can change sign; the later rounds use the true set;
+* multi-start (``starts``): from the intent (or the warm start), the centreline-following controls,
+  u = 0 and a retracting intent at once (vmapped); the feasible result (d_C to 1e-3 d_max) of lowest
+  cost is kept, else the least violating one. The problem is non-convex (heading, the two-sided
+  control set, the tube), and these starts reach different local minima;
 * warm start: :func:`shift` drops the executed u_0 and shifts controls and multipliers.
+
+``method="fista"`` keeps the earlier first-order solver (FISTA with adaptive restart in the same
+diagonal metric, ``step_scale``/``step_growth``): cheaper iterations, but it needs hundreds of
+them and missed the IPOPT comparison targets.
 """
 
 from __future__ import annotations
@@ -655,16 +659,22 @@ def _with_window(config, mats, d: _Data, u) -> _Data:
 def _run_newton(config, mats, d: _Data, u, mu, lo, hi):
     """AL rounds of projected Gauss-Newton iterations from one start (nested ``lax.scan``).
 
-    One iteration, at u with residuals r and Jacobian J (``jax.jacfwd``), H = J^T J + damping,
-    g = J^T r:
+    One iteration (:func:`_newton_step`), with the Gauss-Newton model (g, H) of the AL function at u
+    (:func:`_gauss_newton`):
 
     1. Cauchy point ``u_c = P_D(u - g / D)`` with D the absolute row sums of H (Gershgorin: the
        projected gradient step that decreases the Gauss-Newton model), P_D the exact projection in
        the D-norm;
-    2. the constraints active at u_c fix a subspace (per step: free, along one edge, or fixed);
-       the Newton step of the model in that subspace, ``(P H P + I - P) s = -P grad m(u_c)``;
-    3. candidates u, u_c and ``P_D(u_c + t s)`` for the ``line_search`` factors t are all evaluated
-       (no sequential backtracking) and the one of lowest AL value is kept: monotone descent.
+    2. the constraints active at u_c fix a subspace (per step: free, along one edge, or fixed, a
+       block-diagonal projector P); the Newton step of the model in that subspace,
+       ``(P H P + I - P) s = -P grad m(u_c)`` (one dense 2H x 2H solve);
+    3. candidates u, u_c, ``P_D(u_c + t s)`` for the ``line_search`` factors t and
+       ``P_D(u - t g / D)`` for the ``gradient_steps`` factors (a safeguard where the model is
+       poor, e.g. at a wall it does not see yet) are all evaluated at once (no sequential
+       backtracking) and the one of lowest AL value is kept: monotone descent.
+
+    Each round first projects u onto its (homotopy) control set and fixes a window of
+    ``segment_window`` centreline segments around each state for d_C (:func:`_with_window`).
 
     Returns (u, mu_next, mu_last, rho_last, metric_last) like :func:`_run`.
     """
