@@ -420,10 +420,22 @@ def _train_chunks(env, config, run_dir: Path, latest, offset: float, budget_s, e
     else:
         state = trainer.init(jax.random.PRNGKey(config.seed))
     total = int(config.total_env_steps)
-    while int(state.env_steps) < total:
-        state, _ = trainer.chunk(state)
-        if budget_s is not None and time.perf_counter() - t0 >= budget_s:
-            break
+    every = max(int(config.checkpoint_every_chunks), 0)
+    n_chunks = 0
+    with open(run_dir / "metrics.jsonl", "a") as log:
+        while int(state.env_steps) < total:
+            tc = time.perf_counter()
+            state, m = trainer.chunk(state)
+            log.write(json.dumps(_chunk_log(jax.device_get(m), time.perf_counter() - tc,
+                                            offset + time.perf_counter() - t0)) + "\n")
+            log.flush()
+            n_chunks += 1
+            if budget_s is not None and time.perf_counter() - t0 >= budget_s:
+                break
+            if every and n_chunks % every == 0 and int(state.env_steps) < total:
+                ckpt.save_checkpoint(run_dir, state, config=config, env_info=env_info,
+                                     include_replay=config.checkpoint_replay, keep=config.keep_checkpoints,
+                                     wall_clock_s=offset + time.perf_counter() - t0)
     wall = offset + time.perf_counter() - t0
     path = ckpt.save_checkpoint(run_dir, state, config=config, env_info=env_info,
                                 include_replay=config.checkpoint_replay, keep=config.keep_checkpoints,
@@ -431,6 +443,19 @@ def _train_chunks(env, config, run_dir: Path, latest, offset: float, budget_s, e
     steps = int(state.env_steps)
     return {"finished": steps >= total, "env_steps": steps, "checkpoint": str(path),
             "wall_clock_s": time.perf_counter() - t0, "summary": None}
+
+
+def _chunk_log(m: dict, chunk_s: float, wall_s: float) -> dict:
+    """One metrics.jsonl record of a chunk: episode means of the `*_sum` statistics and the losses."""
+    n = float(m.get("episodes", 0.0))
+    rec = {"kind": "train", "env_steps": int(m["env_steps"]), "grad_steps": int(m["grad_steps"]),
+           "episodes": int(n), "chunk_s": chunk_s, "wall_clock_s": wall_s}
+    for k, v in m.items():
+        if k.endswith("_sum") and n > 0:
+            rec[f"episode_{k[:-4]}"] = float(v) / n
+        elif k in ("critic_loss", "actor_loss", "alpha", "entropy", "q_mean", "learning_rate") and m.get("updated_unrolls", 0) > 0:
+            rec[k] = float(v)
+    return rec
 
 
 def results_dir(out: Optional[str | Path], experiment: str) -> Path:
@@ -547,7 +572,10 @@ def _presets() -> dict:
                            total_env_steps=3_000_000, update_to_data=1 / 256, init_alpha=0.1, learning_rate=1e-3,
                            eval_episodes=50, eval_every_chunks=10, checkpoint_every_chunks=8),
         episodes=50, rollouts=20, block=600, lambdas=tuple(round(0.1 * i, 1) for i in range(11)),
-        lambda_selected=0.1, nmpc_kw=(("d_max_mm", D_MAX_MM),), held_out_arches=16, trainer_eval=True, budget_s=480.0,
+        # trainer_eval=False: the trainer's two evaluation programs would add minutes of GPU compile
+        # per algorithm; the experiments evaluate with their own rollouts (metrics.jsonl is still written).
+        lambda_selected=0.1, nmpc_kw=(("d_max_mm", D_MAX_MM),), held_out_arches=16, trainer_eval=False,
+        budget_s=400.0,
     )
     return {"quick": quick, "full": full}
 
@@ -583,7 +611,7 @@ def add_common_args(ap) -> None:
     ap.add_argument("--checkpoint", "--policy", dest="checkpoint", default=None,
                     help="SAC policy to evaluate: policy folder, checkpoint or run folder (skips training)")
     ap.add_argument("--budget-s", type=float, default=None,
-                    help="time box of the training in this command [s] (full default 480; re-run to resume)")
+                    help="time box of the training in this command [s] (full default 400; re-run to resume)")
     ap.add_argument("--train-only", action="store_true", help="train / resume the policies, then stop")
     ap.add_argument("--seed", type=int, default=0, help="seed of the evaluation reset and policy keys")
     ap.add_argument("--episodes", type=int, default=None, help="evaluation episodes per row (default: preset)")

@@ -1,7 +1,7 @@
 """Refinement-weight ablation: one SAC+LSTM policy, NMPC refinement at each lambda_MPC.
 
     python experiments/ablation_lambda.py --quick                       # CPU, a few minutes
-    python experiments/ablation_lambda.py --train-only --budget-s 480   # full: train / resume SAC (repeat)
+    python experiments/ablation_lambda.py --train-only --budget-s 400   # full: train / resume SAC (repeat)
     python experiments/ablation_lambda.py --out results/ablation_lambda/full
 
 Every row is evaluated on the same episodes (identical reset keys, so identical initial

@@ -1,8 +1,8 @@
 """Comparison across targets: SAC, DDPG and SAC + NMPC refinement (ours), plus held-out arches.
 
     python experiments/compare_anatomies.py --quick
-    python experiments/compare_anatomies.py --train-only --algo sac  --budget-s 480   # full: repeat until finished
-    python experiments/compare_anatomies.py --train-only --algo ddpg --budget-s 480
+    python experiments/compare_anatomies.py --train-only --algo sac  --budget-s 400   # full: repeat until finished
+    python experiments/compare_anatomies.py --train-only --algo ddpg --budget-s 400
     python experiments/compare_anatomies.py --out results/compare_anatomies/full
 
 Training: one SAC+LSTM and one DDPG+LSTM policy, identical settings and budgets
@@ -189,6 +189,7 @@ def _markdown(r: dict) -> str:
             "| path ratio | " + " | ".join(_row(table, "path_ratio", lambda s, t, m: E.fmt_ms(s, 3))) + " |",
             "| reward | " + " | ".join(_row(table, "return", lambda s, t, m: E.fmt_ms(s, 3))) + " |",
             "| boundary viol. | " + " | ".join(_row(table, "boundary_violation_rate", lambda s, t, m: f"{100 * s:.0f}%")) + " |",
+            "| sim. failures | " + " | ".join(_row(table, "failure_rate", lambda s, t, m: f"{100 * s:.0f}%")) + " |",
             "| wall force mean (uN) | " + " | ".join(_row(table, "wall_force_mean_un", lambda s, t, m: f"{s['mean']:.0f}")) + " |",
         ]
 
