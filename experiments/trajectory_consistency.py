@@ -105,6 +105,7 @@ def main(argv=None):
 def _figures(out, methods, env):
     from endojax import figures  # noqa: F401  (Agg backend)
     import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
 
     colours = {"RL": "tab:orange", "RL + NMPC": "tab:blue"}
     fig = plt.figure(figsize=(11, 5))
@@ -133,7 +134,12 @@ def _figures(out, methods, env):
         fig, axes = plt.subplots(1, 2, figsize=(10, 4.5), sharex=True, sharey=True)
         for ax, (name, p) in zip(axes, pooled.items()):
             h, xe, ye = np.histogram2d(p[:, a], p[:, b], bins=bins, density=True)
-            im = ax.imshow(h.T, origin="lower", extent=[xe[0], xe[-1], ye[0], ye[-1]], cmap="magma", aspect="equal")
+            # Log colour scale: the start, where every rollout begins, would otherwise hide the rest.
+            h = np.ma.masked_less_equal(h, 0.0)
+            norm = LogNorm(vmin=h.min(), vmax=h.max()) if h.count() and h.min() < h.max() else None
+            im = ax.imshow(h.T, origin="lower", extent=[xe[0], xe[-1], ye[0], ye[-1]], cmap="magma", aspect="equal",
+                           norm=norm)
+            ax.set_facecolor("black")
             mean = methods[name]["mean_trajectory_mm"]
             ax.plot(mean[:, a], mean[:, b], color="c", lw=1.5)
             ax.set_title(f"{name}: visitation density ({plane})")
@@ -154,12 +160,16 @@ def _markdown(r: dict) -> str:
         f"(100 samples). Hardware: {hw['device']} ({hw['cpu']}, {hw['cpu_count']} cores), jax {hw['jax']}; "
         f"wall clock {r['wall_clock_s']:.0f} s. Policy: `{r['policy']['source']}`.", "",
         "Spread about the mean trajectory and lateral widths across its navigation axis (mm):", "",
-        "| method | success | " + " | ".join(KEYS) + " |", "|---|---|" + "---|" * len(KEYS),
+        "| method | success | sim. failures | " + " | ".join(KEYS) + " |", "|---|---|---|" + "---|" * len(KEYS),
     ]
     for name, m in r["methods"].items():
         s = m["episodes"]["success"]
-        lines.append(f"| {name} | {s['k']}/{s['n']} | " + " | ".join(f"{m['consistency'][k]:.2f}" for k in KEYS) + " |")
-    lines.append("| reduction | | " + " | ".join(f"{100 * r['reduction'][k]:.1f}%" for k in KEYS) + " |")
+        fails = int(round(m["episodes"]["failure_rate"] * s["n"]))
+        lines.append(f"| {name} | {s['k']}/{s['n']} | {fails}/{s['n']} | "
+                     + " | ".join(f"{m['consistency'][k]:.2f}" for k in KEYS) + " |")
+    lines.append("| reduction | | | " + " | ".join(f"{100 * r['reduction'][k]:.1f}%" for k in KEYS) + " |")
+    lines += ["", "All rollouts count, also those ended early by a simulation failure (their trajectory stops "
+                  "where the failure kept the last good state): many failures shrink a method's spread."]
     vk = ("visit_sigma_x", "visit_sigma_y", "visit_sigma_z", "visit_w_xy", "visit_w_xz", "visit_w_3d")
     lines += ["", "Pooled visitation cloud (all rollouts, all steps; per-axis std and PCA minor widths, mm) - the "
                   "construction the published table's sigma_z = 82.5 mm suggests:", "",
@@ -174,6 +184,7 @@ def _markdown(r: dict) -> str:
         lines.append(f"| {name} | " + " | ".join(f"{vals[k]:.2f}" for k in KEYS) + " |")
     lines.append("| reduction | " + " | ".join(
         f"{100 * M.relative_reduction(p['Ours'][k], p['Baseline RL'][k]):.1f}%" for k in KEYS) + " |")
+    lines += ["", "(Reductions computed from the published values; the paper's table gives none for sigma_y.)"]
     ours_x = r["reduction"]["sigma_x"]
     lines += ["", f"Published headline: 13.0% lower sigma_x, 11.4% lower sigma_w_xy. Here: "
                   f"{100 * ours_x:.1f}% (sigma_x about the mean), {100 * r['reduction']['sigma_w_xy']:.1f}% "
