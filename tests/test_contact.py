@@ -96,14 +96,40 @@ def test_deepest_point_of_capsules_in_a_tube():
     np.testing.assert_allclose(deep.axis_point[1], [5.0, 0.0, 1.9], atol=1e-5)  # the deep end
 
 
+def rim_sdf(p):
+    """An introducer (radius 1 mm, along x up to x = 0) opening into a sphere of radius 10 mm centred at x = 9.5:
+    the rim, where the narrow tube meets the sphere, is the kind of edge the wire levers over at the mouth."""
+    intro = _segment_sdf(p, jnp.array([-100.0, 0.0, 0.0]), jnp.array([0.0, 0.0, 0.0]), 1.0)
+    return jnp.minimum(intro, jnp.linalg.norm(p - jnp.array([9.5, 0.0, 0.0]), axis=-1) - 10.0)
+
+
+def test_deepest_point_at_a_rim_and_its_normal():
+    # a 40 mm capsule tilted in the introducer, its distal part past the rim: the SDF along its axis peaks at a
+    # kink at the rim (x ~ -0.45), far from any of 5 samples
+    a, b = jnp.array([[-38.0, 0.0, 0.0]]), jnp.array([[2.0, 1.6, 0.0]])
+    t = jnp.linspace(0.0, 1.0, 4001)
+    dense = rim_sdf(a[0] + t[:, None] * (b - a)[0])
+    exact, t_star = float(dense.max()), float(t[jnp.argmax(dense)])
+    golden = contact.deepest_points(rim_sdf, a, b, jnp.array([0.4]), 5)
+    parabola = contact.deepest_points(rim_sdf, a, b, jnp.array([0.4]), 5, refine=0)
+    assert float(golden.sdf[0]) == pytest.approx(exact, abs=0.01)
+    assert exact - float(parabola.sdf[0]) > 0.05  # what the golden-section search is for
+    np.testing.assert_allclose(golden.axis_point[0], a[0] + t_star * (b - a)[0], atol=0.1)
+    # the normal is perpendicular to the capsule (towards the introducer axis), not the sphere's nearly axial one
+    u = (b - a)[0] / jnp.linalg.norm((b - a)[0])
+    assert abs(float(jnp.dot(golden.normal[0], u))) < 1e-5
+    assert float(golden.normal[0, 1]) < -0.99
+
+
 def test_parabolic_refinement_finds_an_interior_maximum():
     # inside a sphere lumen centred above the capsule's middle, the axis is deepest... at its ends; outside a
     # sphere (an obstacle), it is deepest at the foot of the perpendicular: the interior maximum
     obstacle = lambda p: 3.0 - jnp.linalg.norm(p - jnp.array([1.3, 3.5, 0.0]), axis=-1)
     a, b = jnp.array([[0.0, 0.0, 0.0]]), jnp.array([[4.0, 0.0, 0.0]])
-    deep = contact.deepest_points(obstacle, a, b, jnp.array([0.2]), 5)
-    assert abs(float(deep.axis_point[0, 0]) - 1.3) < 0.1  # samples at 0, 1, 2, ...: refined between them
-    assert float(deep.sdf[0]) == pytest.approx(3.0 - 3.5, abs=5e-3)
+    for refine in (0, 10):  # parabola and golden-section
+        deep = contact.deepest_points(obstacle, a, b, jnp.array([0.2]), 5, refine=refine)
+        assert abs(float(deep.axis_point[0, 0]) - 1.3) < 0.1  # samples at 0, 1, 2, ...: refined between them
+        assert float(deep.sdf[0]) == pytest.approx(3.0 - 3.5, abs=5e-3)
 
 
 def test_contact_frames_are_orthonormal():
@@ -139,7 +165,9 @@ def test_full_speed_into_a_closed_straight_tube_stays_inside_and_balances_the_dr
     # it: sum(f_n) >= |F_drive| / sqrt(1 + mu^2) since each contact's friction is at most mu f_n
     d2, st = _chunk(m, d, FULL_SPEED, STRAIGHT)
     drive = abs(float(d2.actuator_force[0]))
-    assert drive == pytest.approx(CFG.insert_force_max_un, rel=0.01)
+    # (the velocity servo's force is kv (v_cmd - v): 2% below the limit means the jammed wire still creeps at
+    # < 2% of full speed while its buckled shape settles against the 2 x 4 + 6 contact slots)
+    assert drive == pytest.approx(CFG.insert_force_max_un, rel=0.02)
     assert float(st.wall_force_sum_un) >= 0.95 * drive / math.sqrt(1 + CFG.friction ** 2)
     assert float(w.wire_length_mm) == pytest.approx(CFG.length_mm, rel=1e-3)
 

@@ -41,7 +41,10 @@ def test_mjcf_compiles_and_puts_on_device(joint):
     n = c.n_segments
     assert m.nbody == n + 1 and m.ngeom == n + 1  # world + segments; capsules + wall proxy
     assert m.nv == 2 + (3 if joint == "ball" else 2) * (n - 1)
-    assert m.npair == n and m.nu == 2 and m.ntendon == 1
+    # contact slots: none for segment 0 (on the drive axis), body_contact_slots per other body segment,
+    # tip_contact_slots per tip segment
+    assert m.npair == (c.n_body - 1) * c.body_contact_slots + c.n_tip * c.tip_contact_slots
+    assert m.nu == 2 and m.ntendon == 1
     assert m.opt.jacobian == mujoco.mjtJacobian.mjJAC_DENSE
     assert np.all(m.geom_contype == 0) and np.all(m.geom_conaffinity == 0)  # only the explicit pairs collide
     np.testing.assert_allclose(m.pair_friction[:, 0], c.friction)

@@ -77,11 +77,14 @@ class SdfGrid:
       values_mm: (Gx, Gy, Gz) signed distance at the grid nodes.
       origin_mm: (3,) position of node (0, 0, 0).
       spacing_mm: () node spacing.
+      bank_index: None, or () int32: ``values_mm`` is a bank's (A, Gx, Gy, Gz) and this grid is anatomy
+        ``bank_index`` of it (`index_tree_shared_grid`: gathers from the bank instead of copying a grid).
     """
 
     values_mm: jax.Array
     origin_mm: jax.Array
     spacing_mm: jax.Array
+    bank_index: jax.Array | None = None
 
 
 @struct.dataclass
@@ -402,7 +405,7 @@ def sdf_segments(tree: VesselTree, p: jax.Array) -> jax.Array:
 def sdf_grid(grid: SdfGrid, p: jax.Array) -> jax.Array:
     """Trilinear sample of a signed-distance grid at p (..., 3); outside the box the value at
     the nearest box point plus the distance to the box, so it stays positive and grows."""
-    shape = jnp.asarray(grid.values_mm.shape)
+    shape = jnp.asarray(grid.values_mm.shape[-3:])
     g = (p - grid.origin_mm) / grid.spacing_mm
     gc = jnp.clip(g, 0.0, (shape - 1).astype(g.dtype))
     outside = jnp.linalg.norm(g - gc, axis=-1) * grid.spacing_mm
@@ -418,7 +421,9 @@ def sdf_grid(grid: SdfGrid, p: jax.Array) -> jax.Array:
                     * (f[..., 1] if dy else 1 - f[..., 1])
                     * (f[..., 2] if dz else 1 - f[..., 2])
                 )
-                acc = acc + w * v[i0[..., 0] + dx, i0[..., 1] + dy, i0[..., 2] + dz]
+                ix, iy, iz = i0[..., 0] + dx, i0[..., 1] + dy, i0[..., 2] + dz
+                corner = v[ix, iy, iz] if grid.bank_index is None else v[grid.bank_index, ix, iy, iz]
+                acc = acc + w * corner
     return acc + outside
 
 
@@ -442,31 +447,79 @@ def sdf_normal(tree: VesselTree, p: jax.Array) -> tuple[jax.Array, jax.Array]:
     return d.reshape(p.shape[:-1]), n.reshape(p.shape)
 
 
-def with_sdf_grid(tree: VesselTree, spacing_mm: float = 1.0, margin_mm: float = 4.0) -> VesselTree:
-    """Returns the tree with a signed-distance grid sampled from its analytic SDF.
+def _round_cone_sdf_np(p: np.ndarray, a, b, ra, rb) -> np.ndarray:
+    """`_round_cone_sdf` for one segment in float64 numpy: p (..., 3) -> (...) mm (same derivation)."""
+    ba = b - a
+    length = max(float(np.linalg.norm(ba)), 1e-9)
+    u = ba / length
+    pa = p - a
+    y = pa @ u
+    pa2 = np.einsum("...k,...k->...", pa, pa)
+    x = np.sqrt(np.maximum(pa2 - y * y, 0.0) + 1e-12)
+    sin_phi = float(np.clip((ra - rb) / length, -0.999, 0.999))
+    cos_phi = np.sqrt(1.0 - sin_phi * sin_phi)
+    q = -x * sin_phi + y * cos_phi
+    pb = p - b
+    d_a = np.sqrt(pa2 + 1e-12) - ra
+    d_b = np.sqrt(np.einsum("...k,...k->...", pb, pb) + 1e-12) - rb
+    d_side = x * cos_phi + y * sin_phi - ra
+    return np.where(q < 0.0, d_a, np.where(q > length * cos_phi, d_b, d_side))
 
-    Memory is (extent / spacing)^3 float32 values: an arch at 1 mm is about 10 MB.
+
+def grid_values(tree: VesselTree, origin_mm: np.ndarray, shape: tuple[int, int, int], spacing_mm: float,
+                band_mm: float) -> np.ndarray:
+    """(Gx, Gy, Gz) float32 SDF of the round-cone union at the nodes ``origin + spacing * (i, j, k)``.
+
+    Each segment is evaluated only on the nodes of its bounding box grown by ``band_mm`` and min-reduced into
+    the grid, so the values are the analytic union's (to float32) wherever any wall lies within ``band_mm``;
+    nodes farther than that from every segment are set to ``band_mm`` (they lie outside the lumen, beyond
+    any wire that has not already failed). Why not the jitted union at every node: that evaluates every segment
+    at every node (131 x 3.1M for the default arch, 2 minutes on a 2-core CPU); this takes a few seconds.
     """
-    lo, hi = tree.bounds_mm
+    origin = np.asarray(origin_mm, dtype=np.float64)
+    shape = tuple(int(v) for v in shape)
+    vals = np.full(shape, np.inf)
+    sa, sb = np.asarray(tree.seg_a_mm, np.float64), np.asarray(tree.seg_b_mm, np.float64)
+    ra, rb = np.asarray(tree.seg_ra_mm, np.float64), np.asarray(tree.seg_rb_mm, np.float64)
+    real = np.abs(sa).max(axis=1) < PAD_FAR_MM / 2
+    hi_idx = np.asarray(shape) - 1
+    for k in np.nonzero(real)[0]:
+        r = max(ra[k], rb[k]) + band_mm
+        lo = np.clip(np.floor((np.minimum(sa[k], sb[k]) - r - origin) / spacing_mm), 0, hi_idx).astype(int)
+        hi = np.clip(np.ceil((np.maximum(sa[k], sb[k]) + r - origin) / spacing_mm), 0, hi_idx).astype(int)
+        axes = [origin[j] + spacing_mm * np.arange(lo[j], hi[j] + 1) for j in range(3)]
+        pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+        box = tuple(slice(lo[j], hi[j] + 1) for j in range(3))
+        vals[box] = np.minimum(vals[box], _round_cone_sdf_np(pts, sa[k], sb[k], ra[k], rb[k]))
+    return np.minimum(vals, band_mm).astype(np.float32)
+
+
+def with_sdf_grid(tree: VesselTree, spacing_mm: float = 1.0, margin_mm: float = 4.0,
+                  bounds_mm: tuple[np.ndarray, np.ndarray] | None = None) -> VesselTree:
+    """Returns the tree with a signed-distance grid sampled from its analytic SDF (`grid_values`).
+
+    The box is the lumen's bounds grown by ``margin_mm`` (or ``bounds_mm`` = (lo, hi), e.g. one box shared by
+    a bank so the grids stack); values are exact within ``margin_mm`` of any wall. A stacked bank
+    (`stack_trees`) gets one grid per anatomy in the union of their boxes. Memory is (extent / spacing)^3
+    float32 values: an arch at 1 mm is about 10 MB.
+    """
+    if tree.insertion_point_mm.ndim == 2:  # a bank
+        trees = [index_tree(tree, i) for i in range(tree.insertion_point_mm.shape[0])]
+        if bounds_mm is None:
+            boxes = [t.bounds_mm for t in trees]
+            bounds_mm = (np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0))
+        grids = [with_sdf_grid(t, spacing_mm, margin_mm, bounds_mm).grid for t in trees]
+        return tree.replace(grid=jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *grids))
+    lo, hi = tree.bounds_mm if bounds_mm is None else (np.asarray(bounds_mm[0]), np.asarray(bounds_mm[1]))
     lo, hi = lo - margin_mm, hi + margin_mm
     n = np.ceil((hi - lo) / spacing_mm).astype(int) + 1
-    axes = [lo[k] + spacing_mm * np.arange(n[k]) for k in range(3)]
-    pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3).astype(np.float32)
-    fn = jax.jit(lambda q: sdf_segments(tree, q))
-    chunk = 65536
-    vals = np.concatenate([np.asarray(fn(jnp.asarray(_pad_rows(pts[i:i + chunk], chunk))))[: len(pts[i:i + chunk])]
-                           for i in range(0, len(pts), chunk)])
+    vals = grid_values(tree, lo, tuple(n), spacing_mm, max(margin_mm, 2.0 * spacing_mm))
     grid = SdfGrid(
-        values_mm=jnp.asarray(vals.reshape(tuple(n)), dtype=jnp.float32),
+        values_mm=jnp.asarray(vals, dtype=jnp.float32),
         origin_mm=jnp.asarray(lo, dtype=jnp.float32),
         spacing_mm=jnp.asarray(spacing_mm, dtype=jnp.float32),
     )
     return tree.replace(grid=grid)
-
-
-def _pad_rows(a: np.ndarray, n: int) -> np.ndarray:
-    """Pads (m, k) rows to (n, k) by repeating the last, so one compiled chunk size serves all."""
-    return a if len(a) == n else np.concatenate([a, np.repeat(a[-1:], n - len(a), axis=0)])
 
 
 # -------------------------------------------------------------- centreline queries
@@ -582,3 +635,18 @@ def stack_trees(trees: Sequence[VesselTree]) -> VesselTree:
 def index_tree(bank: VesselTree, i: jax.Array | int) -> VesselTree:
     """One anatomy of a stacked bank (works under jit/vmap with a traced index)."""
     return jax.tree_util.tree_map(lambda x: x[i], bank)
+
+
+def index_tree_shared_grid(bank: VesselTree, i: jax.Array | int) -> VesselTree:
+    """`index_tree`, except that the SDF grid stays the bank's and is gathered from by index in `sdf`.
+
+    Why: under `vmap` with a traced index, `index_tree` copies each environment's whole grid (10 MB per
+    arch at 1 mm: 40 GB for 4,096 environments) unless XLA fuses the copy away; this gathers only the 8
+    corners of each query.
+    """
+    if bank.grid is None:
+        return index_tree(bank, i)
+    one = index_tree(bank.replace(grid=None), i)
+    g = bank.grid
+    return one.replace(grid=SdfGrid(values_mm=g.values_mm, origin_mm=g.origin_mm[i], spacing_mm=g.spacing_mm[i],
+                                    bank_index=jnp.asarray(i, jnp.int32)))

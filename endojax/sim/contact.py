@@ -21,6 +21,8 @@ from __future__ import annotations
 
 from typing import Callable, NamedTuple
 
+import math
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -69,17 +71,52 @@ def capsule_axes(d: mjx.Data, geom_ids: np.ndarray, m: mjx.Model) -> tuple[jax.A
     return pos - half[:, None] * axis, pos + half[:, None] * axis, radius
 
 
-def deepest_points(sdf_fn: SdfFn, a: jax.Array, b: jax.Array, radius: jax.Array, n_samples: int) -> DeepestPoints:
-    """Deepest point of each capsule a->b (C, 3) against the SDF.
+GOLDEN = 0.5 * (math.sqrt(5.0) - 1.0)  # 0.618...
 
-    Samples ``n_samples`` points along each axis (both ends included), refines the best sample by a parabola
-    through it and its neighbours, and evaluates value and gradient there: ``n_samples + 1`` SDF evaluations and
-    one gradient per capsule.
+
+def deepest_parameter(sdf_fn: SdfFn, a: jax.Array, b: jax.Array, n_samples: int, refine: int = 10) -> jax.Array:
+    """(C,) parameter s in [0, 1] of the point ``a + s (b - a)`` with the largest SDF on each segment a->b (C, 3).
+
+    Samples ``n_samples`` points (both ends included), then refines the best sample:
+
+    * ``refine > 0``: a golden-section search for the maximum over the bracket of the best sample's neighbours,
+      ``refine`` iterations (one SDF value each, plus two to start), shrinking the bracket by 0.618 each. Why:
+      where the lumen widens abruptly (the introducer's mouth, a branch's ostium) the SDF along a capsule's axis
+      has a kink at the rim, rising slowly on one side (at the capsule's small angle to the wall) and falling
+      steeply on the other; the best coarse sample misses the peak by about (that angle) x (sample spacing),
+      0.3-0.6 mm for a 40 mm body segment, and a parabola through a kink is no better. Golden-section converges
+      on a kink as on a smooth maximum.
+    * ``refine == 0``: a parabola through the best sample and its neighbours (exact for smooth maxima only).
     """
     t = jnp.linspace(0.0, 1.0, n_samples)
-    pts = a[:, None, :] + t[None, :, None] * (b - a)[:, None, :]  # (C, S, 3)
-    f = sdf_fn(pts)  # (C, S)
+    ab = b - a
+    f = sdf_fn(a[:, None, :] + t[None, :, None] * ab[:, None, :])  # (C, S)
     i = jnp.argmax(f, axis=1)
+    last = max(n_samples - 1, 1)
+    if refine > 0 and n_samples >= 2:
+        along = lambda s: sdf_fn(a + s[:, None] * ab)  # (C,) -> (C,)
+        lo = jnp.maximum(i - 1, 0) / last
+        hi = jnp.minimum(i + 1, n_samples - 1) / last
+        c = hi - GOLDEN * (hi - lo)
+        e = lo + GOLDEN * (hi - lo)
+        fc, fe = along(c), along(e)
+
+        def shrink(_, x):
+            lo, hi, c, e, fc, fe = x
+            left = fc > fe  # the maximum lies in [lo, e]: drop (e, hi]
+            lo2, hi2 = jnp.where(left, lo, c), jnp.where(left, e, hi)
+            new = jnp.where(left, hi2 - GOLDEN * (hi2 - lo2), lo2 + GOLDEN * (hi2 - lo2))
+            fnew = along(new)
+            c2, fc2 = jnp.where(left, new, e), jnp.where(left, fnew, fe)
+            e2, fe2 = jnp.where(left, c, new), jnp.where(left, fc, fnew)
+            return lo2, hi2, c2, e2, fc2, fe2
+
+        # a loop, not unrolled: keeps the compiled program small (compile time is a budget, docs/physics.md)
+        _, _, c, e, fc, fe = jax.lax.fori_loop(0, refine, shrink, (lo, hi, c, e, fc, fe))
+        # the best of the sample and the two final interior points (a maximum at a bracket end stays a sample)
+        fi = jnp.take_along_axis(f, i[:, None], axis=1)[:, 0]
+        s = jnp.where(fc >= fe, c, e)
+        return jnp.where(jnp.maximum(fc, fe) > fi, s, i / last)
     if n_samples >= 3:
         c = jnp.clip(i, 1, n_samples - 2)
         fm, f0, fp = (jnp.take_along_axis(f, (c + o)[:, None], axis=1)[:, 0] for o in (-1, 0, 1))
@@ -87,12 +124,44 @@ def deepest_points(sdf_fn: SdfFn, a: jax.Array, b: jax.Array, radius: jax.Array,
         shift = jnp.where(curv < -1e-12, 0.5 * (fm - fp) / jnp.where(curv < -1e-12, curv, -1.0), 0.0)
         # stay within one sample of the best sample
         u = jnp.clip(c + shift, jnp.maximum(i - 1, 0), jnp.minimum(i + 1, n_samples - 1))
-        u = jnp.where(curv < -1e-12, u, i.astype(u.dtype))
-    else:
-        u = i.astype(t.dtype)
-    s = u / (n_samples - 1)
-    p = a + s[:, None] * (b - a)
+        return jnp.where(curv < -1e-12, u, i.astype(u.dtype)) / last
+    return i.astype(t.dtype) / last
+
+
+def deepest_points(sdf_fn: SdfFn, a: jax.Array, b: jax.Array, radius: jax.Array, n_samples: int,
+                   refine: int = 10) -> DeepestPoints:
+    """Deepest point of each capsule a->b (C, 3) mm of ``radius`` (C,) mm against the SDF.
+
+    ``deepest_parameter`` finds the point (``n_samples + refine + 2`` SDF values with golden-section,
+    ``n_samples + 1`` with the parabola), then one value and gradient there. An interior point takes the normal
+    perpendicular to the axis (``point_contacts``); at an end the wall may face the capsule's end cap (the tip
+    against a closed vessel), so the gradient stays as it is.
+    """
+    s = deepest_parameter(sdf_fn, a, b, n_samples, refine)
+    ab = b - a
+    interior = (s > 1e-6) & (s < 1.0 - 1e-6)
+    return point_contacts(sdf_fn, a + s[:, None] * ab, radius, ab, interior)
+
+
+def point_contacts(sdf_fn: SdfFn, p: jax.Array, radius: jax.Array, axis: jax.Array | None = None,
+                   perpendicular: jax.Array | None = None) -> DeepestPoints:
+    """Value, normal and penetration of spheres of ``radius`` (C,) mm at points p (C, 3) mm.
+
+    Where ``perpendicular`` (C,) bool is set, the normal is the SDF gradient with its component along ``axis``
+    (C, 3) removed. Why: at a smooth interior maximum of the SDF along a capsule's axis the gradient is already
+    perpendicular to it, so nothing changes there; but at a kink of the SDF, where the lumen widens abruptly
+    (the introducer's mouth, a branch's ostium: the union of two tubes has a rim there), the gradient is the one
+    of whichever tube wins the min, e.g. the wide vessel's end sphere, whose normal runs nearly along the wire.
+    A contact with that normal holds the wire against insertion and leaves it free to slide sideways over the
+    rim. The true nearest wall point is on the rim, across the axis, which the perpendicular part of either
+    one-sided gradient points to.
+    """
     value, grad = jax.vmap(jax.value_and_grad(lambda x: sdf_fn(x)))(p)
+    if axis is not None:
+        u = axis / jnp.maximum(jnp.linalg.norm(axis, axis=-1, keepdims=True), 1e-9)
+        g_perp = grad - jnp.sum(grad * u, axis=-1, keepdims=True) * u
+        keep = perpendicular & (jnp.linalg.norm(g_perp, axis=-1) > 1e-6)
+        grad = jnp.where(keep[:, None], g_perp, grad)
     gnorm = jnp.linalg.norm(grad, axis=-1, keepdims=True)
     # on the medial axis the gradient may vanish; the contact is then far from active, any unit normal will do
     normal = jnp.where(gnorm > 1e-9, -grad / jnp.maximum(gnorm, 1e-9), jnp.array([0.0, 0.0, 1.0]))
@@ -114,8 +183,48 @@ def contact_frames(normal: jax.Array) -> jax.Array:
 ALWAYS_ACTIVE_MM = 1.0e4
 
 
-def write_sdf_contacts(m: mjx.Model, d: mjx.Data, sdf_fn: SdfFn, slot_geoms: np.ndarray,
-                       n_samples: int) -> tuple[mjx.Data, DeepestPoints, jax.Array]:
+class SlotLayout(NamedTuple):
+    """What each contact slot covers (static numpy arrays, (C,) in contact order; see ``guidewire.py``).
+
+    A slot finds the deepest point of its capsule's axis over the part ``[t0, t1]`` (0: the capsule's ``a`` end,
+    1: its ``b`` end, as ``capsule_axes`` returns them). Body segments are split over two slots: a rigid segment
+    levered over a rim (the introducer's mouth) touches the wall near one end and, on the opposite side, at the
+    other; one slot per segment holds only the deeper of the two, and its normal flips between them.
+
+    geoms: capsule geom ids; t0, t1: the slot's part of the axis;
+    a_next, b_next: the capsule joined at the a / b end (-1: a free end, the tip, or the drive's segment 0).
+    """
+
+    geoms: np.ndarray
+    t0: np.ndarray
+    t1: np.ndarray
+    a_next: np.ndarray
+    b_next: np.ndarray
+
+
+def slot_points(m: mjx.Model, d: mjx.Data, sdf_fn: SdfFn, layout: SlotLayout, n_samples: int,
+                refine: int) -> DeepestPoints:
+    """Contact point of every slot (``SlotLayout``): fields (C, 3) / (C,).
+
+    Normals (``point_contacts``): perpendicular to the capsule's axis inside it, perpendicular to the wire's
+    tangent (the two capsules' mean axis) at a joint, the plain SDF gradient at the free tip end.
+    """
+    a, b, r = capsule_axes(d, layout.geoms, m)
+    ab = b - a
+    a2 = a + jnp.asarray(layout.t0, a.dtype)[:, None] * ab
+    b2 = a + jnp.asarray(layout.t1, a.dtype)[:, None] * ab
+    s = layout.t0 + deepest_parameter(sdf_fn, a2, b2, n_samples, refine) * (layout.t1 - layout.t0)
+    axis = d.geom_xmat[layout.geoms][:, :, 2]
+    a_axis = d.geom_xmat[np.maximum(layout.a_next, 0)][:, :, 2]
+    b_axis = d.geom_xmat[np.maximum(layout.b_next, 0)][:, :, 2]
+    at_a, at_b = s <= 1e-6, s >= 1.0 - 1e-6
+    tangent = jnp.where(at_a[:, None], axis + a_axis, jnp.where(at_b[:, None], axis + b_axis, axis))
+    free = (at_a & (layout.a_next < 0)) | (at_b & (layout.b_next < 0))
+    return point_contacts(sdf_fn, a + s[:, None] * ab, r, tangent, ~free)
+
+
+def write_sdf_contacts(m: mjx.Model, d: mjx.Data, sdf_fn: SdfFn, layout: SlotLayout, n_samples: int,
+                       refine: int = 10) -> tuple[mjx.Data, DeepestPoints, jax.Array]:
     """Overwrite the contact slots' dist / pos / frame from the SDF. Call after ``mjx.collision``.
 
     The slots' ``includemargin`` is set to ``ALWAYS_ACTIVE_MM`` so that ``mjx.make_constraint`` keeps every row;
@@ -124,13 +233,13 @@ def write_sdf_contacts(m: mjx.Model, d: mjx.Data, sdf_fn: SdfFn, slot_geoms: np.
     Args:
       m, d: MJX model and data after ``mjx.collision`` (kinematics done).
       sdf_fn: lumen SDF, (..., 3) mm -> (...) mm.
-      slot_geoms: (ncon,) static capsule geom id of each contact slot (geom2 of its pair).
-      n_samples: points per capsule axis.
+      layout: what each slot is (``SlotLayout``, static).
+      n_samples, refine: points per capsule axis and golden-section iterations (``deepest_points``).
     Returns:
-      the data with contacts replaced, the deepest points (C = ncon) and the pairs' margins (C,) mm.
+      the data with contacts replaced, the contact points (C = ncon, in slot order) and the pairs' margins (C,) mm.
     """
-    a, b, r = capsule_axes(d, slot_geoms, m)
-    deep = deepest_points(sdf_fn, a, b, r, n_samples)
+    deep = slot_points(m, d, sdf_fn, layout, n_samples, refine)
+    r = deep.penetration - deep.sdf  # the slot's radius
     # midpoint between the wall point (p - sdf * g) and the capsule surface point (p + r * g), g = -normal
     pos = deep.axis_point - deep.normal * (0.5 * (r - deep.sdf))[:, None]
     c = d._impl.contact

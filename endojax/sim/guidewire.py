@@ -121,6 +121,12 @@ class GuidewireConfig:
         frictionless wall. (An elliptic cone was tried: with the always-active rows of
         ``contact.speculative_rows`` its friction acts across gaps, and walls leaked 10x more.)
       contact_samples: points sampled along each capsule's axis to find its deepest point against the SDF.
+      contact_refine: golden-section iterations refining that point (0: a parabola through the best samples,
+        which misses the kink of the SDF at a lip, such as the introducer's mouth; ``contact.deepest_points``).
+      body_contact_slots / tip_contact_slots: contact slots per body / tip segment, each the deepest point of
+        an equal part of the segment's axis. A rigid body segment levered over a rim (the introducer's mouth)
+        touches the wall near one end and, on the opposite side, at the other; one slot holds only the deeper
+        of the two (docs/physics.md, "Stability"). Segment 0 has none: the drive keeps it on the introducer axis.
       wall_contact: False builds the wire without contact pairs (free space; benchmarks without contact).
     gravity_mm_s2: gravity [mm/s^2]; zero by default: in blood the wire's net weight (~1e4 uN for 250 mm) is
       small against its bending and wall forces (~1e5-1e6 uN), and the anatomy frame's "down" is not fixed.
@@ -159,6 +165,9 @@ class GuidewireConfig:
     margin_mm: float = 0.02
     condim: int = 3
     contact_samples: int = 5
+    contact_refine: int = 10
+    body_contact_slots: int = 2
+    tip_contact_slots: int = 1
     wall_contact: bool = True
     gravity_mm_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
@@ -203,6 +212,11 @@ class GuidewireConfig:
             bad("condim", self.condim, "the SDF wall contact supports 1 (frictionless) or 3 (sliding friction)")
         if self.contact_samples < 2:
             bad("contact_samples", self.contact_samples, "need >= 2 points per capsule (its two ends)")
+        if self.body_contact_slots < 1 or self.tip_contact_slots < 1:
+            bad("body_contact_slots/tip_contact_slots", (self.body_contact_slots, self.tip_contact_slots),
+                "need >= 1 slot per segment")
+        if self.contact_refine < 0:
+            bad("contact_refine", self.contact_refine, "must be >= 0 (0: parabolic refinement)")
         if self.condim == 3 and not self.friction >= MIN_FRICTION:
             bad("friction", self.friction, f"condim 3 needs friction >= {MIN_FRICTION} (see the condim docstring); "
                 "use condim=1 for a frictionless wall")
@@ -397,11 +411,14 @@ def build_mjcf(config: GuidewireConfig, insertion_point: Sequence[float] = (0.0,
         w(f'{indent}</body>')
     w('  </worldbody>')
     if c.wall_contact:
+        # Segment 0 gets no slot: the drive's slide and hinge keep it on the introducer axis, so it cannot reach
+        # the wall (nor can joint 1, its distal end). Segment i's k slots are k identical pairs, in order.
         w('  <contact>')
-        for i in range(n):
-            w(f'    <pair geom1="{PROXY_GEOM}" geom2="{geom_name(i)}" condim="{c.condim}" '
-              f'friction="{c.friction:.9g} {c.friction:.9g} 0.005 0.0001 0.0001" solref="{_f(c.solref)}" '
-              f'solimp="{_f(c.solimp)}" margin="{c.margin_mm:.9g}"/>')
+        for i in range(1, n):
+            for _ in range(c.body_contact_slots if i < c.n_body else c.tip_contact_slots):
+                w(f'    <pair geom1="{PROXY_GEOM}" geom2="{geom_name(i)}" condim="{c.condim}" '
+                  f'friction="{c.friction:.9g} {c.friction:.9g} 0.005 0.0001 0.0001" solref="{_f(c.solref)}" '
+                  f'solimp="{_f(c.solimp)}" margin="{c.margin_mm:.9g}"/>')
         w('  </contact>')
     w('  <tendon>')
     w(f'    <spatial name="{TENDON}" width="0.02">')

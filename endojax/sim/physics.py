@@ -94,6 +94,8 @@ class Physics(NamedTuple):
         ``n`` (static int) steps under ``lax.scan`` with constant ctrl; stats aggregated over the steps.
     readout(model, data, sdf_fn=None) -> WireState
         Tip, tracking points, polyline, inserted length, wire length and penetration at the current qpos.
+    slot_layout, force_rows, slot_bodies: the static contact-slot tables (``contact.SlotLayout``; (C, R) efc rows
+        of each slot; (C,) body of each slot's capsule), for diagnostics and stage benchmarks.
     """
 
     config: gw.GuidewireConfig
@@ -104,6 +106,9 @@ class Physics(NamedTuple):
     substeps: Callable[..., tuple[mjx.Data, StepStats]]
     readout: Callable[..., WireState]
     tracking_arc_mm: np.ndarray
+    slot_layout: contact_lib.SlotLayout | None = None
+    force_rows: np.ndarray | None = None
+    slot_bodies: np.ndarray | None = None
 
 
 def load_model(config: gw.GuidewireConfig, insertion_point=(0.0, 0.0, 0.0),
@@ -328,8 +333,10 @@ def make_physics(config: gw.GuidewireConfig = gw.GuidewireConfig(), sdf_fn: Opti
     mask_idx = np.array([a for a, _ in in_vessel_mask], dtype=int)
     mask_arc = np.array([s for _, s in in_vessel_mask])
 
-    # Contact slots: which capsule each slot belongs to (static), read from one eager collision pass.
-    slot_geoms = slot_bodies = np.zeros(0, dtype=int)
+    # Contact slots: which capsule and which part of its axis each slot covers (static), read from one eager
+    # collision pass (slots follow the MJCF's pairs; a segment's k identical pairs split its axis in k parts).
+    layout = contact_lib.SlotLayout(*(np.zeros(0, dtype=int),) * 5)
+    slot_bodies = np.zeros(0, dtype=int)
     force_rows = np.zeros((0, 1), dtype=int)
     if config.wall_contact:
         d0 = mjx.collision(model, mjx.kinematics(model, mjx.make_data(model)))
@@ -340,6 +347,21 @@ def make_physics(config: gw.GuidewireConfig = gw.GuidewireConfig(), sdf_fn: Opti
             raise RuntimeError("make_physics: unexpected contact slot layout (geom1 must be the wall proxy, geom2 "
                                f"a capsule), got {geom_pairs.tolist()}")
         slot_geoms = geom_pairs[:, 1]
+        cap = {int(mj_model.geom_bodyid[g]) - 1: g for g in range(mj_model.ngeom)
+               if mj_model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE}  # segment index -> geom
+        seg = np.asarray(mj_model.geom_bodyid[slot_geoms]) - 1
+        # is a capsule's `a` end (contact.capsule_axes) its proximal one? (its body's origin is the joint)
+        a_end, _, _ = contact_lib.capsule_axes(d0, slot_geoms, model)
+        a_proximal = (np.linalg.norm(np.asarray(a_end) - np.asarray(d0.xpos)[seg + 1], axis=1)
+                      < 1e-3 * np.asarray(mj_model.geom_size[slot_geoms, 1]) + 1e-6)
+        prev = np.array([cap.get(i - 1, -1) for i in seg])
+        nxt = np.array([cap.get(i + 1, -1) for i in seg])
+        t0, t1 = np.zeros(len(seg)), np.ones(len(seg))
+        for g in np.unique(slot_geoms):
+            k = np.nonzero(slot_geoms == g)[0]
+            t0[k], t1[k] = np.arange(len(k)) / len(k), np.arange(1, len(k) + 1) / len(k)
+        layout = contact_lib.SlotLayout(slot_geoms, t0, t1, np.where(a_proximal, prev, nxt),
+                                        np.where(a_proximal, nxt, prev))
         dim = np.asarray(d0._impl.contact.dim)
         adr = np.asarray(d0._impl.contact.efc_address)
         if not np.all(dim == dim[0]) or dim[0] not in (1, 3):
@@ -394,7 +416,8 @@ def make_physics(config: gw.GuidewireConfig = gw.GuidewireConfig(), sdf_fn: Opti
         # (mjx.factor_m moves to _implicit_solve, which factors the implicit update's matrix instead)
         d = mjx.collision(m, d)
         if config.wall_contact:
-            d, deep, margin = contact_lib.write_sdf_contacts(m, d, sdf, slot_geoms, config.contact_samples)
+            d, deep, margin = contact_lib.write_sdf_contacts(m, d, sdf, layout, config.contact_samples,
+                                                             config.contact_refine)
             pen, outside = jnp.max(deep.penetration), jnp.max(deep.sdf) > 0.0
         else:
             pen, outside = jnp.array(-jnp.inf), jnp.array(False)
@@ -440,8 +463,8 @@ def make_physics(config: gw.GuidewireConfig = gw.GuidewireConfig(), sdf_fn: Opti
         tracking = d.xpos[track_body] + x0 * jnp.asarray(track_off, d.xpos.dtype)[:, None]
         tip_body = n  # last segment
         if sdf is not None and config.wall_contact:
-            a, b, r = contact_lib.capsule_axes(d, slot_geoms, m)
-            pen = jnp.max(contact_lib.deepest_points(sdf, a, b, r, config.contact_samples).penetration)
+            pen = jnp.max(contact_lib.slot_points(m, d, sdf, layout, config.contact_samples,
+                                                  config.contact_refine).penetration)
         else:
             pen = jnp.array(jnp.nan, d.qpos.dtype)
         return WireState(
@@ -456,7 +479,8 @@ def make_physics(config: gw.GuidewireConfig = gw.GuidewireConfig(), sdf_fn: Opti
             finite=jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel)),
         )
 
-    return Physics(config, mj_model, model, init, step, substeps, readout, tracking_arc)
+    return Physics(config, mj_model, model, init, step, substeps, readout, tracking_arc, layout, force_rows,
+                   slot_bodies)
 
 
 def scale_stiffness(model: mjx.Model, scale: jax.Array) -> mjx.Model:
