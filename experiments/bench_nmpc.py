@@ -314,6 +314,11 @@ def cost_gap(j_ours, j_ipopt, floor=GAP_FLOOR):
     return (np.asarray(j_ours) - np.asarray(j_ipopt)) / np.maximum(np.asarray(j_ipopt), floor)
 
 
+def single_start_gap(j_start, j_best):
+    """Gap of one IPOPT start to the best start; 1e9 where that start failed."""
+    return np.where(np.isfinite(j_start), cost_gap(np.where(np.isfinite(j_start), j_start, 0.0), j_best), 1e9)
+
+
 def step_fn(config, dtype=jnp.float32):
     """jit of one receding-horizon step for a batch: reference trajectory, warm-started solve, shift.
 
@@ -495,12 +500,10 @@ def main(argv=None):
             "ipopt_ms_three_starts_median": 1e3 * float(np.median(ip["seconds"].sum(0))),
             "ipopt_max_violation": {"box": float(box_i[ok].max()), "curvature_rad_s": float(curv_i[ok].max()),
                                     "d_c_mm": float(dc_i[ok].max())},
-            # A failed start counts as an infinite gap (it is in the percentiles, not averaged).
+            # A failed start counts as a gap of 1e9 (so it sits in the upper percentiles).
             "ipopt_single_start_cost_gap_vs_best": {
-                name: {"median": float(np.median(np.where(np.isfinite(ip["j_all"][s][ok]),
-                                                          cost_gap(ip["j_all"][s][ok], j_ref[ok]), np.inf))),
-                       "p95": float(np.percentile(np.where(np.isfinite(ip["j_all"][s][ok]),
-                                                           cost_gap(ip["j_all"][s][ok], j_ref[ok]), np.inf), 95)),
+                name: {"median": float(np.median(single_start_gap(ip["j_all"][s][ok], j_ref[ok]))),
+                       "p95": float(np.percentile(single_start_gap(ip["j_all"][s][ok], j_ref[ok]), 95)),
                        "failed": int(np.sum(~np.isfinite(ip["j_all"][s][ok])))}
                 for s, name in enumerate(("intent", "zero", "centreline"))},
         })
