@@ -513,6 +513,12 @@ EVAL_RANDOMISATION = (("stiffness_scale_range", (0.8, 1.2)), ("friction_range", 
 # 11-16 mm); it does not bound the tip inside the 3-6 mm branches (a per-point, radius-aware
 # bound would; see docs/experiments.md).
 D_MAX_MM = 12.0
+# No retraction by the refinement [mm/s]. The env zeroes a retraction only when the wire is
+# already at its initial insertion at the start of the step, so one step at -35 mm/s from 20.5 mm
+# pulls the J-tip into the introducer: a penetration failure (quick run with the env's limits:
+# every "ours" episode failed in its first steps). A workaround until the env guards the
+# predicted insertion; docs/experiments.md.
+NMPC_V_MIN_MM_S = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -558,7 +564,7 @@ def _presets() -> dict:
         # The NMPC dominates the CPU rollout time (~10 ms a solve): a short horizon and few iterations.
         episodes=3, rollouts=6, block=16, lambdas=(0.0, 0.1, 0.5, 1.0), lambda_selected=0.1,
         nmpc_kw=(("horizon", 8), ("outer_iterations", 2), ("inner_iterations", 10), ("homotopy_rounds", 1),
-                 ("homotopy_iterations", 10), ("d_max_mm", D_MAX_MM)),
+                 ("homotopy_iterations", 10), ("d_max_mm", D_MAX_MM), ("v_min_mm_s", NMPC_V_MIN_MM_S)),
         held_out_arches=2, trainer_eval=False, budget_s=None,
     )
     full = ExperimentPreset(
@@ -574,7 +580,8 @@ def _presets() -> dict:
         episodes=50, rollouts=20, block=600, lambdas=tuple(round(0.1 * i, 1) for i in range(11)),
         # trainer_eval=False: the trainer's two evaluation programs would add minutes of GPU compile
         # per algorithm; the experiments evaluate with their own rollouts (metrics.jsonl is still written).
-        lambda_selected=0.1, nmpc_kw=(("d_max_mm", D_MAX_MM),), held_out_arches=16, trainer_eval=False,
+        lambda_selected=0.1, nmpc_kw=(("d_max_mm", D_MAX_MM), ("v_min_mm_s", NMPC_V_MIN_MM_S)), held_out_arches=16,
+        trainer_eval=False,
         budget_s=400.0,
     )
     return {"quick": quick, "full": full}
