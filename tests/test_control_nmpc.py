@@ -167,7 +167,7 @@ def test_gauss_newton_model_matches_the_residual_jacobian():
     u = nmpc.reference_controls(cfg, x0, x_ref) + jnp.asarray(rng.normal(size=(h, 2)) * [3.0, 0.3])
     mu = jnp.where(jnp.arange(h - 1) % 2 == 0, 3.0, 0.0)
     rho = jnp.full((h - 1,), 10.0)
-    grad, hess, metric = nmpc._gauss_newton(cfg, mats, d, u, mu, rho)
+    grad, hess, metric = jax.jit(lambda d, u, mu, rho: nmpc._gauss_newton(cfg, mats, d, u, mu, rho))(d, u, mu, rho)
 
     def res(flat):
         comps = nmpc._predict(mats, d, flat.reshape(h, 2))
@@ -177,7 +177,7 @@ def test_gauss_newton_model_matches_the_residual_jacobian():
 
     gfun = lambda flat: nmpc._dist_residual(cfg, d, nmpc._predict(mats, d, flat.reshape(h, 2)))  # noqa: E731
     flat = u.reshape(-1)
-    jr, g, jg = jax.jacfwd(res)(flat), gfun(flat), jax.jacfwd(gfun)(flat)
+    jr, g, jg = jax.jit(lambda f: (jax.jacfwd(res)(f), gfun(f), jax.jacfwd(gfun)(f)))(flat)
     active = mu + rho * g > 0
     near = active | (g >= nmpc._G_NEAR)
     assert 0 < int(active.sum()) < h - 1 and int(near.sum()) > int(active.sum())  # all three kinds of row
@@ -186,7 +186,7 @@ def test_gauss_newton_model_matches_the_residual_jacobian():
     dg = jnp.diagonal(want)
     want = want + jnp.diag(cfg.damping * dg + 1e-9 * dg.max() + 1e-12)
     np.testing.assert_allclose(np.asarray(hess), np.asarray(want), rtol=1e-10, atol=1e-12 * float(jnp.abs(want).max()))
-    al_grad = jax.grad(lambda f: nmpc._al(cfg, mats, d, f.reshape(h, 2), mu, rho))(flat)
+    al_grad = jax.jit(jax.grad(lambda f: nmpc._al(cfg, mats, d, f.reshape(h, 2), mu, rho)))(flat)
     np.testing.assert_allclose(np.asarray(grad), np.asarray(al_grad), rtol=1e-10, atol=1e-12)
     # Gershgorin: the diagonal metric majorises the model, D - H is positive semidefinite.
     assert float(jnp.linalg.eigvalsh(jnp.diag(metric.reshape(-1)) - hess).min()) >= -1e-9 * float(metric.max())
