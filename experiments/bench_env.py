@@ -1,16 +1,20 @@
-"""Benchmark the batched navigation environment: steps/s against batch size and wire length.
+"""Benchmark the batched navigation environment: steps/s against batch size and wire length; stability runs.
 
-Each configuration compiles one jitted `lax.scan` of `--steps` control steps over a vmapped
-batch of environments with random actions and automatic reset, times it after a warm-up,
-and records compile time and peak device memory. A long random-action run (`--stress-steps`)
-counts simulation failures (non-finite state, wire outside the lumen) for the stability report.
+Each configuration compiles one jitted `lax.scan` of `--steps` control steps over a vmapped batch of
+environments with random actions and automatic reset, times it after a warm-up, and records compile time and
+peak device memory. Configurations run in the order given (segments outer, batches inner) and the JSON and
+markdown are rewritten after each one, so a run stopped by `--budget-s` or a time limit keeps what it measured.
 
-    python experiments/bench_env.py --out benchmarks/                     # CPU defaults
-    python experiments/bench_env.py --batches 1024,4096,8192,16384 --segments 10,20 --out benchmarks/
+    python experiments/bench_env.py --out benchmarks/                                  # CPU defaults
+    python experiments/bench_env.py --segments 20,10 --batches 1024,4096,8192 --budget-s 330 --out $OUT
+    python experiments/bench_env.py --stress-env-steps 1000000 --batches 8192 --segments 20 --out $OUT
 
-Writes benchmarks/env_<device>.json (one record per configuration with device, batch,
-n_segments, substeps, sdf, compile_s, env_steps_per_s, physics_steps_per_s,
-peak_memory_bytes) and benchmarks/env_<device>.md.
+`--stress-env-steps N` skips the throughput table and instead runs at least N random-action env steps (the
+first batch and segment count given), counting failures (non-finite state, or a capsule more than
+`max_penetration_mm` past the wall) and recording the deepest penetration of any step that did not fail.
+
+Writes <out>/env_<device>[_<tag>].json (one record per configuration: device, batch, n_segments, substeps,
+timestep_s, sdf, compile_s, env_steps_per_s, physics_steps_per_s, peak_memory_bytes, failures, ...) and .md.
 """
 
 from __future__ import annotations
@@ -25,7 +29,6 @@ import jax
 import jax.numpy as jnp
 
 from endojax.anatomy.arch import default_arch
-from endojax.anatomy.vessel import with_sdf_grid
 from endojax.env.navigation import NavigationEnv, make_env
 from experiments_common import device_name, device_slug
 
@@ -38,7 +41,11 @@ def peak_memory_bytes() -> int:
 
 
 def make_rollout(env: NavigationEnv, batch: int, steps: int):
-    """jit(rng) -> (final states, failures, episodes): `steps` random-action control steps."""
+    """jit(rng) -> (final states, failures, episodes ended, non-finite failures, deepest ok penetration [mm]).
+
+    `steps` control steps of random actions (insertion mostly forward, the hard case for the wall) with
+    automatic reset of ended episodes.
+    """
     reset = jax.vmap(env.reset)
     step = jax.vmap(env.step)
 
@@ -47,23 +54,33 @@ def make_rollout(env: NavigationEnv, batch: int, steps: int):
         state = reset(jax.random.split(k0, batch))
 
         def body(carry, _):
-            state, rng, fails, eps = carry
+            state, rng, fails, eps, nonfinite, pen = carry
             rng, ka, kr = jax.random.split(rng, 3)
             action = jax.random.uniform(ka, (batch, 2), minval=-1.0, maxval=1.0)
             action = action.at[:, 0].set(jnp.abs(action[:, 0]) * 0.8 + 0.2)  # mostly forward
             nxt = step(state, action)
-            fails = fails + jnp.sum(nxt.metrics["failure"])
+            failed = nxt.metrics["failure"]
+            fails = fails + jnp.sum(failed)
+            nonfinite = nonfinite + jnp.sum(nxt.metrics["failure_nonfinite"])
+            pen = jnp.maximum(pen, jnp.max(jnp.where(failed > 0, -jnp.inf, nxt.metrics["penetration_max_mm"])))
             eps = eps + jnp.sum(nxt.done)
             fresh = reset(jax.random.split(kr, batch))
             done = nxt.done.astype(bool)
             nxt = jax.tree_util.tree_map(
                 lambda f, n: jnp.where(done.reshape((-1,) + (1,) * (n.ndim - 1)), f, n), fresh, nxt)
-            return (nxt, rng, fails, eps), None
+            return (nxt, rng, fails, eps, nonfinite, pen), None
 
-        (state, _, fails, eps), _ = jax.lax.scan(body, (state, rng, 0.0, 0.0), None, length=steps)
-        return state, fails, eps
+        init = (state, rng, 0.0, 0.0, 0.0, -jnp.inf)
+        (state, _, fails, eps, nonfinite, pen), _ = jax.lax.scan(body, init, None, length=steps)
+        return state, fails, eps, nonfinite, pen
 
     return jax.jit(run)
+
+
+def _record(env: NavigationEnv, batch: int) -> dict:
+    return {"batch": batch, "n_segments": env.wire.n_segments, "substeps": env.substeps,
+            "timestep_s": env.wire.timestep_s, "sdf": env.config.sdf,
+            "contact_slots": int(env.physics.mj_model.npair), "solver_iterations": env.wire.solver_iterations}
 
 
 def bench_one(env: NavigationEnv, batch: int, steps: int, repeats: int) -> dict:
@@ -71,98 +88,214 @@ def bench_one(env: NavigationEnv, batch: int, steps: int, repeats: int) -> dict:
     t0 = time.perf_counter()
     compiled = run.lower(jax.random.PRNGKey(0)).compile()
     compile_s = time.perf_counter() - t0
-    out = compiled(jax.random.PRNGKey(1))
-    jax.block_until_ready(out)
+    jax.block_until_ready(compiled(jax.random.PRNGKey(1)))  # warm-up
     t0 = time.perf_counter()
-    fails = eps = 0.0
+    fails = eps = nonfinite = 0.0
+    pen = float("-inf")
     for r in range(repeats):
-        _, f, e = compiled(jax.random.PRNGKey(2 + r))
-        fails, eps = fails + float(f), eps + float(e)
+        _, f, e, nf, p = compiled(jax.random.PRNGKey(2 + r))
+        fails, eps, nonfinite, pen = fails + float(f), eps + float(e), nonfinite + float(nf), max(pen, float(p))
     wall = time.perf_counter() - t0
     env_steps = batch * steps * repeats
-    return {
-        "batch": batch, "n_segments": env.wire.n_segments, "substeps": env.substeps,
-        "timestep_s": env.wire.timestep_s, "compile_s": round(compile_s, 2),
-        "env_steps_per_s": env_steps / wall, "physics_steps_per_s": env_steps * env.substeps / wall,
-        "env_steps": env_steps, "failures": fails, "episodes_ended": eps,
-        "peak_memory_bytes": peak_memory_bytes(),
-    }
+    return {**_record(env, batch), "compile_s": round(compile_s, 2), "env_steps_per_s": env_steps / wall,
+            "physics_steps_per_s": env_steps * env.substeps / wall, "env_steps": env_steps, "failures": fails,
+            "failures_nonfinite": nonfinite, "episodes_ended": eps, "penetration_max_ok_mm": pen,
+            "peak_memory_bytes": peak_memory_bytes()}
+
+
+def stress(env: NavigationEnv, batch: int, env_steps: int, chunk: int) -> dict:
+    """At least `env_steps` random-action env steps in calls of `chunk` control steps; failure counts."""
+    run = make_rollout(env, batch, chunk)
+    t0 = time.perf_counter()
+    compiled = run.lower(jax.random.PRNGKey(0)).compile()
+    compile_s = time.perf_counter() - t0
+    n_calls = max(1, -(-env_steps // (batch * chunk)))
+    fails = eps = nonfinite = 0.0
+    pen = float("-inf")
+    t0 = time.perf_counter()
+    for r in range(n_calls):
+        _, f, e, nf, p = compiled(jax.random.PRNGKey(100 + r))
+        fails, eps, nonfinite, pen = fails + float(f), eps + float(e), nonfinite + float(nf), max(pen, float(p))
+        print(f"stress call {r + 1}/{n_calls}: failures so far {fails:.0f}", flush=True)
+    wall = time.perf_counter() - t0
+    done = batch * chunk * n_calls
+    return {**_record(env, batch), "stress": True, "compile_s": round(compile_s, 2), "env_steps": done,
+            "failures": fails, "failures_nonfinite": nonfinite, "episodes_ended": eps,
+            "penetration_max_ok_mm": pen, "wall_s": wall, "env_steps_per_s": done / wall,
+            "peak_memory_bytes": peak_memory_bytes()}
+
+
+def stage_profile(env: NavigationEnv, batch: int, warm_steps: int = 10, repeats: int = 20) -> dict:
+    """Seconds per call of each stage of one physics step (`physics.step`'s sequence), jit(vmap) at `batch`.
+
+    The state is taken after `warm_steps` random-action control steps, so the wire touches the wall. Stages:
+    tree passes (kinematics, com_pos, tendon, crb: position-dependent, once per body level each), the SDF
+    contacts (collision + deepest points), constraint rows (make_constraint + speculative rows), the velocity
+    and actuation passes (fwd_velocity: rne, a tree pass; actuators), the implicit constraint solve (factor
+    M - dt dF/dv, Newton), and the integration. Each stage is compiled on its own, so the sum exceeds a fused
+    step; the shares are what matters.
+    """
+    from mujoco import mjx
+
+    from endojax.sim import contact as contact_lib
+    from endojax.sim import physics as physics_lib
+
+    phys = env.physics
+    run = make_rollout(env, batch, warm_steps)
+    state = run(jax.random.PRNGKey(7))[0]
+    layout = phys.slot_layout
+    cfg = env.wire
+
+    def per_env(fn):
+        def one(info, d):
+            m, tree = env._model(info)
+            return fn(m, d, env.sdf_fn(tree))
+        return jax.jit(jax.vmap(one))
+
+    def tree_passes(m, d, sdf):
+        d = physics_lib.chain_kinematics(m, d, cfg.joint)
+        d = mjx.com_pos(m, d)
+        d = mjx.tendon(m, d)
+        return mjx.crb(m, d)
+
+    def contacts(m, d, sdf):
+        d = mjx.collision(m, d)
+        return contact_lib.write_sdf_contacts(m, d, sdf, layout, cfg.contact_samples, cfg.contact_refine)
+
+    def rows(m, d, sdf):
+        d, _, margin = contact_lib.write_sdf_contacts(m, d, sdf, layout, cfg.contact_samples, cfg.contact_refine)
+        d = mjx.make_constraint(m, d)
+        return contact_lib.speculative_rows(m, d, margin, phys.force_rows, phys.slot_bodies)
+
+    def velocity(m, d, sdf):
+        d = mjx.transmission(m, d)
+        d = mjx.fwd_velocity(m, d)
+        return mjx.fwd_actuation(m, d)
+
+    def solve(m, d, sdf):
+        d = d.replace(qfrc_smooth=d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator)
+        return physics_lib._implicit_solve(m, d, cfg.integrator)
+
+    def integrate(m, d, sdf):
+        return mjx.euler(physics_lib._no_eulerdamp(m), d)
+
+    def full(m, d, sdf):
+        return phys.step(m, d, jnp.array([10.0, 0.0]), sdf)[0]
+
+    stages = [("tree passes", tree_passes), ("SDF contacts", contacts), ("constraint rows", rows),
+              ("velocity + actuation", velocity), ("constraint solve", solve), ("integrate", integrate),
+              ("whole physics step", full)]
+    d = state.pipeline_state
+    out = {}
+    for name, fn in stages:
+        f = per_env(fn)
+        res = f(state.info, d)
+        jax.block_until_ready(res)
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            r = f(state.info, d)
+        jax.block_until_ready(r)
+        out[name] = (time.perf_counter() - t0) / repeats
+        # feed each stage the previous stage's output, as in the step
+        if name != "whole physics step":
+            d = res[0] if isinstance(res, tuple) else res
+    return out
 
 
 def segments_to_wire(n: int) -> dict:
-    """A wire of n segments: about 40% in the fine tip, the rest in the graded body."""
+    """A wire of n segments: about 40% in the fine tip, the rest in the graded body (20 = the default wire)."""
     n_tip = max(2, int(round(0.4 * n)))
     return {"n_body": n - n_tip, "n_tip": n_tip}
+
+
+def write(records: list, out: Path, name: str, tag: str, steps: int):
+    out.mkdir(parents=True, exist_ok=True)
+    stem = f"env_{device_slug(name)}" + (f"_{tag}" if tag else "")
+    (out / f"{stem}.json").write_text(json.dumps(records, indent=1))
+    lines = [f"# Environment benchmark on {name}", "",
+             f"Random actions with auto-reset, {steps} control steps per timed call, jax {jax.__version__}. "
+             "Failures: non-finite state or a capsule more than 1 mm past the wall; the deepest penetration "
+             "is over the steps that did not fail.", "",
+             "| sdf | segments | slots | batch | substeps | compile s | env steps/s | physics steps/s | peak mem MiB "
+             "| env steps | failures | deepest ok mm |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in records:
+        lines.append(f"| {r['sdf']} | {r['n_segments']} | {r['contact_slots']} | {r['batch']} | {r['substeps']} | "
+                     f"{r['compile_s']:.1f} | {r['env_steps_per_s']:,.0f} | "
+                     f"{r.get('physics_steps_per_s', r['env_steps_per_s'] * r['substeps']):,.0f} | "
+                     f"{r['peak_memory_bytes'] / 2**20:,.0f} | {r['env_steps']:,} | {r['failures']:.0f} | "
+                     f"{r['penetration_max_ok_mm']:.2f} |" + (" (stress)" if r.get("stress") else ""))
+    (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
+    return out / f"{stem}.json"
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     on_gpu = jax.devices()[0].platform != "cpu"
-    ap.add_argument("--batches", default="1024,4096,8192,16384" if on_gpu else "1,16,64")
-    ap.add_argument("--segments", default="20" if on_gpu else "10")
-    ap.add_argument("--sdf", default="analytic", help="comma list of analytic,grid")
+    ap.add_argument("--batches", default="1024,4096,8192" if on_gpu else "1,16,64")
+    ap.add_argument("--segments", default="20,10" if on_gpu else "10")
+    ap.add_argument("--sdf", default="tree", help="comma list of \"tree\" (the env default: the analytic union) and \"grid\"")
     ap.add_argument("--steps", type=int, default=20, help="control steps per timed call")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--timestep", type=float, default=None, help="physics timestep [s] (default: the env's)")
-    ap.add_argument("--stress-steps", type=int, default=0, help="extra random-action control steps per env "
-                    "at the largest batch, counting failures (GPU: use >= 1e6 / batch)")
+    ap.add_argument("--budget-s", type=float, default=0.0, help="start no new configuration after this many "
+                    "seconds (0: no limit); results are written after every configuration")
+    ap.add_argument("--stress-env-steps", type=int, default=0, help="run a stability test of at least this many "
+                    "env steps instead of the throughput table (first batch and segment count)")
+    ap.add_argument("--stress-chunk", type=int, default=50, help="control steps per compiled stress call")
+    ap.add_argument("--stages", action="store_true", help="profile the stages of one physics step instead "
+                    "(first batch and segment count; per sdf mode); writes env_stages_<device>.json")
+    ap.add_argument("--tag", default="", help="suffix of the output file names")
     ap.add_argument("--out", default="benchmarks")
     args = ap.parse_args(argv)
 
     name = device_name()
+    out = Path(args.out)
     tree = default_arch()
+    batches = [int(b) for b in args.batches.split(",")]
+    segments = [int(s) for s in args.segments.split(",")]
+    start = time.perf_counter()
     records = []
-    for sdf_mode in args.sdf.split(","):
-        t = with_sdf_grid(tree, 1.0) if sdf_mode == "grid" else tree
-        for nseg in [int(s) for s in args.segments.split(",")]:
-            kw = segments_to_wire(nseg)
-            if args.timestep:
-                kw["timestep_s"] = args.timestep
-            env = make_env(t, **kw)
-            for batch in [int(b) for b in args.batches.split(",")]:
-                rec = {"device": name, "sdf": sdf_mode, **bench_one(env, batch, args.steps, args.repeats)}
-                records.append(rec)
-                print(json.dumps(rec), flush=True)
-    if args.stress_steps:
-        best = max(records, key=lambda r: r["env_steps_per_s"])
-        kw = segments_to_wire(best["n_segments"])
+
+    def env_for(nseg, sdf):
+        kw = segments_to_wire(nseg)
         if args.timestep:
             kw["timestep_s"] = args.timestep
-        env = make_env(tree if best["sdf"] == "analytic" else with_sdf_grid(tree, 1.0), **kw)
-        chunk = max(1, min(args.stress_steps, 200))
-        run = make_rollout(env, best["batch"], chunk)
-        fails = eps = 0.0
-        n_calls = max(1, args.stress_steps // chunk)
-        t0 = time.perf_counter()
-        for r in range(n_calls):
-            _, f, e = run(jax.random.PRNGKey(100 + r))
-            fails, eps = fails + float(f), eps + float(e)
-        stress = {"device": name, "stress": True, "batch": best["batch"], "n_segments": best["n_segments"],
-                  "env_steps": best["batch"] * chunk * n_calls, "failures": fails, "episodes_ended": eps,
-                  "wall_s": time.perf_counter() - t0}
-        records.append(stress)
-        print(json.dumps(stress), flush=True)
+        return make_env(tree, sdf=sdf, **kw)
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    slug = device_slug(name)
-    (out / f"env_{slug}.json").write_text(json.dumps(records, indent=1))
-    lines = [f"# Environment benchmark on {name}", "",
-             f"Random actions with auto-reset, {args.steps} control steps per timed call, jax {jax.__version__}.", "",
-             "| sdf | segments | batch | substeps | compile s | env steps/s | physics steps/s | peak mem MiB | failures |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for r in records:
-        if r.get("stress"):
-            continue
-        lines.append(f"| {r['sdf']} | {r['n_segments']} | {r['batch']} | {r['substeps']} | {r['compile_s']:.1f} | "
-                     f"{r['env_steps_per_s']:,.0f} | {r['physics_steps_per_s']:,.0f} | "
-                     f"{r['peak_memory_bytes'] / 2**20:,.0f} | {r['failures']:.0f}/{r['episodes_ended']:.0f} |")
-    for r in records:
-        if r.get("stress"):
-            lines += ["", f"Stability: {r['env_steps']:,} random-action env steps at batch {r['batch']}: "
-                      f"{r['failures']:.0f} failures in {r['episodes_ended']:.0f} ended episodes."]
-    (out / f"env_{slug}.md").write_text("\n".join(lines) + "\n")
-    print(f"wrote {out / f'env_{slug}.json'} and .md")
+    if args.stages:
+        rows = []
+        for sdf_mode in args.sdf.split(","):
+            env = env_for(segments[0], sdf_mode)
+            prof = stage_profile(env, batches[0])
+            rows.append({"device": name, **_record(env, batches[0]), "seconds_per_call": prof})
+            print(json.dumps(rows[-1]), flush=True)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / f"env_stages_{device_slug(name)}.json").write_text(json.dumps(rows, indent=1))
+        return rows
+
+    if args.stress_env_steps:
+        rec = {"device": name, **stress(env_for(segments[0], args.sdf.split(",")[0]), batches[0],
+                                         args.stress_env_steps, args.stress_chunk)}
+        print(json.dumps(rec), flush=True)
+        records.append(rec)
+        path = write(records, out, name, args.tag or "stress", args.stress_chunk)
+        print(f"wrote {path} and .md")
+        return records
+
+    for sdf_mode in args.sdf.split(","):
+        for nseg in segments:
+            env = env_for(nseg, sdf_mode)
+            for batch in batches:
+                if args.budget_s and time.perf_counter() - start > args.budget_s:
+                    print(f"budget of {args.budget_s:.0f} s spent: skipping sdf={sdf_mode} segments={nseg} "
+                          f"batch={batch}", flush=True)
+                    continue
+                rec = {"device": name, **bench_one(env, batch, args.steps, args.repeats)}
+                records.append(rec)
+                print(json.dumps(rec), flush=True)
+                path = write(records, out, name, args.tag, args.steps)
+    print(f"wrote {path} and .md")
     return records
 
 

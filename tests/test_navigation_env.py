@@ -89,13 +89,15 @@ def test_injected_nan_ends_only_that_episode(arch_env):
     np.testing.assert_array_equal(np.asarray(clean.pipeline_state.qpos[0]), np.asarray(out.pipeline_state.qpos[0]))
 
 
-def test_random_actions_keep_outputs_finite_and_failures_rare(arch_env):
+def test_random_actions_keep_outputs_finite_and_failures_rarer_than_measured(arch_env):
     """32 environments x 100 control steps of forward-biased random actions, reset on done.
 
-    The issue asks for zero failures; the current wire does not meet that (measured on CPU:
-    92 failures, all penetration > 1 mm, in 64 x 300 = 19,200 steps, 0.48%). This test guards
-    what holds: no non-finite value ever leaves the env, failures end their episode, and they
-    stay rare (< 2% of steps). Reuses the fixture's compiled step (no second MJX compile).
+    A failure is a non-finite state or a capsule more than `max_penetration_mm` past the wall; the issue asks
+    for none, which this wire does not meet yet. Measured on CPU (docs/physics.md, "Stability"), 64 x 100 steps
+    at the default 5 ms: 4 failures (0.06%, all J-tip snaps in the LCCA, none non-finite); 32 (0.5%) at 10 ms and
+    1.5% with the earlier one-slot contacts. This test guards what holds: no non-finite value ever leaves the
+    env or the physics, failures end their episode, and they stay below 0.3% of steps (which the 10 ms and the
+    old contact model exceed). Reuses the fixture's compiled step (no second MJX compile).
     """
     env, reset, step = arch_env
     batch, steps = 32, 100
@@ -103,7 +105,7 @@ def test_random_actions_keep_outputs_finite_and_failures_rare(arch_env):
         lambda a, b: jnp.where(d.reshape((-1,) + (1,) * (b.ndim - 1)), a, b), f, n))
     key = jax.random.PRNGKey(3)
     state = reset(jax.random.split(key, batch))
-    failures, finite = 0.0, True
+    failures, nonfinite, finite, deepest = 0.0, 0.0, True, -np.inf
     for t in range(steps):
         key, ka, kr = jax.random.split(key, 3)
         a = jax.random.uniform(ka, (batch, 2), minval=-1.0, maxval=1.0)
@@ -111,12 +113,16 @@ def test_random_actions_keep_outputs_finite_and_failures_rare(arch_env):
         state = step(state, a)
         failed = state.metrics["failure"]
         failures += float(failed.sum())
+        nonfinite += float(state.metrics["failure_nonfinite"].sum())
         assert bool(jnp.all(state.done >= failed))  # a failure always ends its episode
+        deepest = max(deepest, float(state.metrics["penetration_max_mm"].max()))
         finite &= bool(jnp.all(jnp.isfinite(state.obs)) & jnp.all(jnp.isfinite(state.reward)))
         finite &= all(bool(jnp.all(jnp.isfinite(v))) for v in state.metrics.values())
         state = select(state.done.astype(bool), reset(jax.random.split(kr, batch)), state)
-    assert finite
-    assert failures / (batch * steps) < 0.02, failures
+    assert finite and nonfinite == 0
+    assert failures / (batch * steps) < 0.003, failures
+    # the penetration metric only counts steps that did not fail: never past the failure threshold
+    assert deepest <= env.config.max_penetration_mm, deepest
 
 
 def test_brax_training_wrappers_run(tube_env):

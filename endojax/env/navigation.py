@@ -46,9 +46,10 @@ class NavigationConfig:
       targets: names of the targets an episode may use; one is drawn per reset.
       control_hz: control (fluoroscopy frame) rate [Hz].
       timestep_s: physics timestep [s] (replaces the wire's); None keeps GuidewireConfig.timestep_s.
-        substeps = round(1 / (control_hz * timestep)). 10 ms (13 substeps a frame) is the default:
-        in a 30-step random-rotation probe on the default arch it failed as rarely as 2 ms (1/30 each)
-        at a fifth of the cost.
+        substeps = round(1 / (control_hz * timestep)). 5 ms (27 substeps a frame) is the default: in
+        64 x 100 random-action steps on the default arch (10-segment wire, docs/physics.md "Stability")
+        it failed 4 times against 32 at 10 ms and 1 in 64 x 50 at 2.5 ms (the same J-tip snap), at half
+        the cost of 2.5 ms. Zero failures is not reached at any of these.
       max_steps: truncation limit [control steps].
       initial_insertion_mm: inserted length at reset [mm] (tip this far past the insertion point), and
         the least the robot retracts to: pulling the bent J-tip back into the 1 mm introducer
@@ -59,6 +60,11 @@ class NavigationConfig:
       w_step: constant reward per step (negative: a penalty); w_boundary: penalty weight while the
         tip is closer than d_min_mm to the wall (0 by default, as in the decoupled design).
       max_penetration_mm: a capsule deeper than this past the wall counts as a simulation failure.
+      sdf: the anatomy's SDF in the step: "tree" (default) uses the tree as given (its grid if it has one,
+        else the exact round-cone union); "grid" samples it onto a trilinear grid of spacing
+        sdf_grid_spacing_mm [mm] at construction (`vessel.with_sdf_grid`, ~2 s on CPU; p95 error 0.05 mm
+        near the wall), ~50x cheaper per query on CPU, but not yet validated by the stability runs
+        (docs/physics.md, "Stability").
       lao_rad, cran_rad: C-arm orientation [rad] (see `anatomy.projection`).
       Domain randomisation (off at the defaults):
       stiffness_scale_range: per-environment bending stiffness scale, uniform in [lo, hi].
@@ -68,7 +74,7 @@ class NavigationConfig:
 
     targets: tuple[str, ...] = ("lcca",)
     control_hz: float = 7.5
-    timestep_s: float | None = 0.01
+    timestep_s: float | None = 0.005
     max_steps: int = 1000
     initial_insertion_mm: float = 20.0
     n_tracking: int = 3
@@ -80,6 +86,8 @@ class NavigationConfig:
     w_boundary: float = 0.0
     d_min_mm: float = 0.5
     max_penetration_mm: float = 1.0
+    sdf: str = "tree"
+    sdf_grid_spacing_mm: float = 1.0
     lao_rad: float = 0.0
     cran_rad: float = 0.0
     stiffness_scale_range: tuple[float, float] = (1.0, 1.0)
@@ -122,6 +130,10 @@ class NavigationEnv(Env):
                  wire: GuidewireConfig | None = None):
         wire = default_wire() if wire is None else wire
         self.config = config
+        if config.sdf not in ("grid", "tree"):
+            raise ValueError(f'NavigationConfig.sdf={config.sdf!r}: use "grid" or "tree"')
+        if config.sdf == "grid" and vessel_tree.grid is None:
+            vessel_tree = vessel.with_sdf_grid(vessel_tree, config.sdf_grid_spacing_mm)
         self.banked = vessel_tree.insertion_point_mm.ndim == 2
         self.tree = vessel_tree
         self.n_anatomies = int(vessel_tree.insertion_point_mm.shape[0]) if self.banked else 1
@@ -163,7 +175,7 @@ class NavigationEnv(Env):
         return jnp.array([self.wire.v_insert_max_mm_s, self.wire.omega_max_rad_s])
 
     def anatomy(self, index: jax.Array) -> VesselTree:
-        return vessel.index_tree(self.tree, index) if self.banked else self.tree
+        return vessel.index_tree_shared_grid(self.tree, index) if self.banked else self.tree
 
     def _model(self, info: dict[str, Any]):
         """The MJX model of one environment: its insertion pose and randomised parameters."""
@@ -231,7 +243,8 @@ class NavigationEnv(Env):
         obs = self._obs(info, track2d, tree, target)
         zero = jnp.zeros(())
         metrics = {
-            "success": zero, "failure": zero, "steps": zero, "path_ratio": zero, "return": zero,
+            "success": zero, "failure": zero, "failure_nonfinite": zero, "steps": zero, "path_ratio": zero,
+            "return": zero,
             "wall_force_mean_un": zero, "wall_force_max_un": zero, "penetration_max_mm": jnp.asarray(wire.penetration_max_mm),
             "inserted_mm": jnp.asarray(wire.inserted_mm), "boundary_violation": zero,
         }
@@ -256,7 +269,8 @@ class NavigationEnv(Env):
         # the replay buffer or (through batched reductions) any other environment.
         # "Outside beyond a tolerance": a capsule surface deeper than max_penetration_mm past the
         # wall (its axis may leave the lumen by up to max_penetration_mm - radius).
-        failed = ~(stats.finite & wire.finite) | ~(stats.penetration_max_mm <= cfg.max_penetration_mm)
+        nonfinite = ~(stats.finite & wire.finite)
+        failed = nonfinite | ~(stats.penetration_max_mm <= cfg.max_penetration_mm)
         data = jax.tree_util.tree_map(lambda new, old: jnp.where(failed, old, new), data, state.pipeline_state)
         tip = jnp.where(failed, info["tip_mm"], wire.tip_mm)
         track3d = jnp.where(failed, jnp.zeros_like(wire.tracking_mm), wire.tracking_mm)
@@ -294,6 +308,7 @@ class NavigationEnv(Env):
         metrics = {
             "success": reached.astype(jnp.float32),
             "failure": failed.astype(jnp.float32),
+            "failure_nonfinite": nonfinite.astype(jnp.float32),
             "steps": steps.astype(jnp.float32),
             "path_ratio": vessel.path_ratio(remaining, info["initial_path_mm"]),
             "return": episode_return,
