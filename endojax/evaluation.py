@@ -515,9 +515,9 @@ EVAL_RANDOMISATION = (("stiffness_scale_range", (0.8, 1.2)), ("friction_range", 
 D_MAX_MM = 12.0
 # No retraction by the refinement [mm/s]. The env zeroes a retraction only when the wire is
 # already at its initial insertion at the start of the step, so one step at -35 mm/s from 20.5 mm
-# pulls the J-tip into the introducer: a penetration failure (quick run with the env's limits:
-# every "ours" episode failed in its first steps). A workaround until the env guards the
-# predicted insertion; docs/experiments.md.
+# pulls the J-tip into the introducer. With the env before commit a8dcfef that was a penetration
+# failure (quick run with the env's limits: every "ours" episode failed in its first steps); the
+# 5 ms env no longer fails in a random-action probe, so this may be lifted (docs/experiments.md).
 NMPC_V_MIN_MM_S = 0.0
 
 
