@@ -1,11 +1,12 @@
 """Wall contact from the vessel's signed-distance field, written into MJX's contact arrays.
 
-MJX collides meshes only as convex hulls, so the lumen cannot be a collision geom. Instead each capsule of the
-wire owns one contact slot (an explicit ``<pair>`` against a static proxy sphere, see ``guidewire.py``). After
+MJX collides meshes only as convex hulls, so the lumen cannot be a collision geom. Instead the capsules of the
+wire own contact slots (explicit ``<pair>``s against a static proxy sphere, see ``guidewire.py``; a slot covers
+part of a capsule's axis, ``SlotLayout``). After
 ``mjx.collision`` has filled the slots (with meaningless sphere-capsule results but the right friction, solref,
 solimp, margin and condim from the pairs), ``write_sdf_contacts`` overwrites each slot's
 
-* ``dist``: ``-(sdf(p*) + r)``, minus the penetration of the capsule's deepest point ``p*`` on its axis,
+* ``dist``: ``-(sdf(p*) + r)``, minus the penetration of the deepest point ``p*`` on the slot's part of the axis,
 * ``pos``: midway between the wall point and the capsule surface point along the SDF gradient,
 * ``frame``: rows (normal, tangent1, tangent2), normal ``= -grad sdf / |grad sdf|``: from the wall (geom1, the
   static proxy) into the lumen, towards the capsule (geom2), which is MuJoCo's convention (normal from geom1 to

@@ -24,10 +24,11 @@ Layout of the generated MJCF (see ``docs/physics.md``):
   towards it.
 * A spatial tendon ``wire_length`` threads sites at every joint and at the tip; its length is sensed
   (``tendonpos`` sensor) and equals the wire's arc length while the chain is inextensible.
-* Wall contact: one explicit ``<pair>`` per capsule against a static proxy sphere ``wall_proxy``. The pairs size
-  MJX's contact arrays and carry friction / solref / solimp / margin / condim; ``endojax.sim.contact`` overwrites
-  their distance, position and frame from the vessel SDF. All geoms have ``contype = conaffinity = 0`` so MuJoCo
-  generates no other contacts (in particular no self-contacts along the chain).
+* Wall contact: explicit ``<pair>``s of the capsules against a static proxy sphere ``wall_proxy``: two per body
+  segment, one per tip segment, none for segment 0 (``body_contact_slots`` / ``tip_contact_slots``). The pairs
+  size MJX's contact arrays and carry friction / solref / solimp / margin / condim; ``endojax.sim.contact``
+  overwrites their distance, position and frame from the vessel SDF. All geoms have ``contype = conaffinity = 0``
+  so MuJoCo generates no other contacts (in particular no self-contacts along the chain).
 """
 
 from __future__ import annotations
