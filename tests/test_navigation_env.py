@@ -94,10 +94,11 @@ def test_random_actions_keep_outputs_finite_and_failures_rarer_than_measured(arc
 
     A failure is a non-finite state or a capsule more than `max_penetration_mm` past the wall; the issue asks
     for none, which this wire does not meet yet. Measured on CPU (docs/physics.md, "Stability"), 64 x 100 steps
-    at the default 5 ms: 4 failures (0.06%, all J-tip snaps in the LCCA, none non-finite); 32 (0.5%) at 10 ms and
-    1.5% with the earlier one-slot contacts. This test guards what holds: no non-finite value ever leaves the
-    env or the physics, failures end their episode, and they stay below 0.3% of steps (which the 10 ms and the
-    old contact model exceed). Reuses the fixture's compiled step (no second MJX compile).
+    at the default 5 ms: 4 failures (0.06%, all J-tip snaps in the LCCA, none non-finite); 22 (0.34%) with one
+    contact slot per body segment, 17 (0.27%) with the earlier contacts, and 29 in the first 64 x 50 (0.9%) at
+    10 ms. This test guards what holds: no
+    non-finite value ever leaves the env or the physics, failures end their episode, and they stay below 0.3%
+    of steps. Reuses the fixture's compiled step (no second MJX compile).
     """
     env, reset, step = arch_env
     batch, steps = 32, 100
