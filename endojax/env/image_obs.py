@@ -213,9 +213,4 @@ def make_env(vessel_tree=None, observation: str = "state", image: ImageObsConfig
       observation: "state" (the plain `NavigationEnv`) or "image" (`ImageObservationWrapper`).
       image, detector: the wrapper's config and detector (used only for "image").
     """
-    if observation not in OBSERVATIONS:
-        raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
-    env = navigation.make_env(vessel_tree, **overrides)
-    if observation == "state":
-        return env
-    return ImageObservationWrapper(env, image, detector)
+    return navigation.make_env(vessel_tree, observation=observation, image=image, detector=detector, **overrides)

@@ -20,6 +20,8 @@ projected insertion point): image-plane coordinates of `n_tracking` points along
 wire for the current and previous frame, the target's image position, the previous action.
 `state.info` also carries the MPC's inputs: `tip_state` = [x, y, vx, vy, theta] (mm, mm/s, rad)
 in the image plane, and `path_xy` (P, 2) mm, the projected centreline path to the target.
+`wire_points_mm` (n+1, 3) is the wire polyline (proximal end to tip) for renderers and plots.
+`make_env(..., observation="image")` appends a rendered fluoroscopy frame (`env.image_obs`).
 """
 
 from __future__ import annotations
@@ -237,6 +239,7 @@ class NavigationEnv(Env):
             force_sum=jnp.zeros(()),
             truncation=jnp.zeros(()),
             tip_mm=wire.tip_mm,
+            wire_points_mm=wire.points_mm,
             tip_state=jnp.concatenate([tip2d, jnp.zeros(2), projection.heading(wire.tip_dir, self.rot)[None]]),
             path_xy=projection.project(tree.target_path_mm[target], self.rot),
         )
@@ -302,6 +305,7 @@ class NavigationEnv(Env):
             rng=rng, prev_track_uv=track2d, prev_action=a, remaining_mm=remaining, step_count=steps,
             episode_return=episode_return, force_sum=force_sum, truncation=truncated.astype(jnp.float32),
             tip_mm=tip,
+            wire_points_mm=jnp.where(failed, info["wire_points_mm"], wire.points_mm),
             tip_state=jnp.where(failed, info["tip_state"],
                                 jnp.concatenate([tip2d, vel2d, projection.heading(wire.tip_dir, self.rot)[None]])),
         )
@@ -332,15 +336,26 @@ class NavigationEnv(Env):
         ])
 
 
-def make_env(vessel_tree: VesselTree | None = None, **overrides) -> NavigationEnv:
+def make_env(vessel_tree: VesselTree | None = None, observation: str = "state", image=None, detector=None,
+             **overrides) -> Env:
     """A navigation env on `vessel_tree` (default: the shipped default arch), config overrides by keyword.
 
     Keywords that are GuidewireConfig fields go to the wire, the rest to NavigationConfig.
+    observation: "state" (this module's observation) or "image" (a synthetic fluoroscopy frame
+    rendered inside the step is appended: `endojax.env.image_obs.ImageObservationWrapper`, configured
+    by `image` (an `ImageObsConfig`) and `detector`).
     """
     from endojax.anatomy.arch import default_arch
+    from endojax.env import image_obs
 
+    if observation not in image_obs.OBSERVATIONS:
+        raise ValueError(f"observation must be one of {image_obs.OBSERVATIONS}, got {observation!r}")
     wire_fields = {f.name for f in dataclasses.fields(GuidewireConfig)}
     wire_kw = {k: v for k, v in overrides.items() if k in wire_fields and k != "timestep_s"}
     nav_kw = {k: v for k, v in overrides.items() if k not in wire_kw}
-    return NavigationEnv(vessel_tree if vessel_tree is not None else default_arch(), NavigationConfig(**nav_kw),
-                         default_wire(**wire_kw))
+    env = NavigationEnv(vessel_tree if vessel_tree is not None else default_arch(), NavigationConfig(**nav_kw),
+                        default_wire(**wire_kw))
+    if observation == "state":
+        return env
+    return image_obs.ImageObservationWrapper(env, image if image is not None else image_obs.ImageObsConfig(),
+                                             detector)
