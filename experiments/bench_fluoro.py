@@ -35,9 +35,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
-import re
 import resource
 import sys
 import time
@@ -51,23 +48,9 @@ from endojax.anatomy import projection, vessel
 from endojax.anatomy.arch import make_bank, random_configs
 from endojax.perception import detector as det
 from endojax.perception import fluoro, wire_shapes
+from experiments_common import device_name, device_slug  # (the script's folder is on sys.path)
 
 RENDER_MODES = ("cached", "full", "wire", "obs")
-
-
-def device_name() -> str:
-    d = jax.devices()[0]
-    if d.platform == "cpu":
-        try:
-            cpu = next(l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name"))
-        except (OSError, StopIteration):
-            cpu = platform.processor() or "cpu"
-        return f"CPU {cpu} ({os.cpu_count()} cores)"
-    return d.device_kind
-
-
-def device_slug(name: str) -> str:
-    return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")[:40]
 
 
 def peak_memory_bytes() -> int:

@@ -18,9 +18,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import platform
-import re
 import shlex
 import sys
 import time
@@ -36,6 +33,7 @@ from endojax.anatomy.arch import make_bank, random_configs
 from endojax.perception import detector as det
 from endojax.perception import fluoro
 from endojax.perception.wire_shapes import WireShapeConfig
+from experiments_common import device_name, device_slug  # (the script's folder is on sys.path)
 
 PRESETS = {
     # CPU demo: low resolution, few anatomies and steps.
@@ -45,21 +43,6 @@ PRESETS = {
     "full": dict(px=128, train_anatomies=100, test_anatomies=40, steps=8000, batch=64, channels="16,32,64,64",
                  lr=2e-3, eval_frames=4096, log_every=500),
 }
-
-
-def device_name() -> str:
-    d = jax.devices()[0]
-    if d.platform == "cpu":
-        try:
-            cpu = next(l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name"))
-        except (OSError, StopIteration):
-            cpu = platform.processor() or "cpu"
-        return f"CPU {cpu} ({os.cpu_count()} cores)"
-    return d.device_kind
-
-
-def device_slug(name: str) -> str:
-    return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")[:40]
 
 
 def evaluate(params, dconf: det.DetectorConfig, bank, lumens, rot, wconf: WireShapeConfig, n_frames: int,
