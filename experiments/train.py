@@ -17,6 +17,7 @@ import argparse
 import ast
 import dataclasses
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -149,7 +150,13 @@ def main(argv=None):
                          "GuidewireConfig field, e.g. n_body=6), repeatable")
     ap.add_argument("--export", default=None, metavar="DIR", help="also export the final policy to DIR")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("--compile-cache", default=os.environ.get("ENDOJAX_JAX_CACHE", ".jax_cache"),
+                    metavar="DIR", help="JAX persistent compilation cache (a rerun skips most of the MJX "
+                    "compile); '' turns it off (default $ENDOJAX_JAX_CACHE or .jax_cache)")
     args = ap.parse_args(argv)
+    from endojax.evaluation import enable_compilation_cache
+
+    enable_compilation_cache(args.compile_cache or None)
 
     if args.list_presets:
         for name, p in PRESETS.items():
