@@ -162,7 +162,6 @@ def test_gauss_newton_model_matches_the_residual_jacobian():
     mats = K.rollout_matrices(h, cfg.dt_s, cfg.smoothing)
     d = nmpc._Data(x0, jnp.asarray([20.0, 0.5]), x_ref, K.polyline_segments(path), nmpc._state_weights(cfg, w),
                    (1 - w.lambda_mpc) * w.r, w.r)
-    d = d._replace(gram=nmpc._gram(cfg, mats, d.sw))
     # Around the centreline-following controls, so that the tip leaves the tube late in the horizon.
     u = nmpc.reference_controls(cfg, x0, x_ref) + jnp.asarray(rng.normal(size=(h, 2)) * [3.0, 0.3])
     mu = jnp.where(jnp.arange(h - 1) % 2 == 0, 3.0, 0.0)
