@@ -725,7 +725,7 @@ def _schedule(config: NMPCConfig):
 
 
 def _run_newton(config, k: _Consts, d: _Data, u, mu, lo, hi):
-    """AL rounds of projected Gauss-Newton iterations from one start (flat ``lax.scan``\ s).
+    """AL rounds of projected Gauss-Newton iterations from one start (flat ``lax.scan`` loops).
 
     One iteration (:func:`_newton_step`), with the Gauss-Newton model (g, H) of the AL function at u
     (:func:`_gauss_newton`):
