@@ -149,6 +149,32 @@ def test_constraints_hold_on_random_instances_default_horizon():
     assert np.mean(d_naive > cfg.d_max_mm) > 0.3
 
 
+def test_named_configs_and_fast_config_constraints_hold():
+    assert nmpc.named_config("accurate") == nmpc.default_config()
+    fast = nmpc.named_config("fast")
+    assert fast == nmpc.NMPCConfig.fast() and fast.starts == () and fast.homotopy_rounds == 0
+    with pytest.raises(ValueError, match="unknown configuration"):
+        nmpc.named_config("slow")
+    # The fast settings keep the control constraints exact (projection) and, on a short receding-horizon
+    # run warm-started from its own shifted solutions, the tip in the tube.
+    rng = np.random.default_rng(4)
+    n = 8
+    paths = _arc_paths(rng, n)
+    x = jnp.asarray(_on_path_states(rng, paths))
+    u_rl = jnp.asarray(rng.uniform([-45.0, -4.0], [45.0, 4.0], (n, 2)))
+    warm = _cold(fast, n)
+    for _ in range(4):
+        sol, _ = _solve(fast, x, u_rl, jnp.asarray(paths), warm=warm)
+        u = np.asarray(sol.u)
+        assert np.all(u >= fast.u_min - 1e-9) and np.all(u <= fast.u_max + 1e-9)
+        curv = np.abs(u[..., 1]) - fast.kappa_max_rad_mm * (np.abs(u[..., 0]) + fast.eps_mm_s)
+        assert curv.max() <= 1e-9
+        d = np.asarray(jax.vmap(K.distance_to_polyline)(sol.x[:, 2:, :2], jnp.asarray(paths)))
+        assert d.max() <= fast.d_max_mm * (1 + 1e-3)
+        x = K.step(x, sol.u[:, 0], fast.dt_s, fast.smoothing)
+        warm = jax.vmap(nmpc.shift)(sol)
+
+
 def test_gauss_newton_model_matches_the_residual_jacobian():
     # The structured O(H^2) model equals J^T J (+ the AL rows) built from jax.jacfwd of the residuals.
     cfg = SMALL

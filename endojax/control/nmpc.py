@@ -52,7 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from endojax.control import kinematic
-from endojax.control.projection import box_violation, curvature_violation, project
+from endojax.control.projection import box_violation, curvature_violation, project, project_fused
 
 
 @dataclasses.dataclass(frozen=True)
@@ -163,6 +163,19 @@ class NMPCConfig:
     def replace(self, **changes) -> "NMPCConfig":
         return dataclasses.replace(self, **changes)
 
+    @classmethod
+    def accurate(cls, **overrides) -> "NMPCConfig":
+        """The default solver settings: cold solves at the IPOPT comparison's quality (4 starts x 64
+        iterations; see docs/nmpc.md for the measured quality and time)."""
+        return cls(**overrides)
+
+    @classmethod
+    def fast(cls, **overrides) -> "NMPCConfig":
+        """Settings for a receding-horizon rollout, where each solve is warm-started from the shifted
+        previous one (:func:`shift`): one start and few iterations (``FAST_SETTINGS``). Cold solves
+        with it are much worse than with :meth:`accurate` (docs/nmpc.md has both measured)."""
+        return cls(**{**FAST_SETTINGS, **overrides})
+
     @property
     def u_min(self) -> np.ndarray:
         """(2,) lower control bounds [mm/s, rad/s]."""
@@ -174,9 +187,24 @@ class NMPCConfig:
         return np.array([self.v_max_mm_s, self.omega_max_rad_s])
 
 
+# Solver settings of NMPCConfig.fast() (the problem fields keep their defaults).
+FAST_SETTINGS = dict(starts=(), homotopy_rounds=0, outer_iterations=3, inner_iterations=2, rho_init=100.0,
+                     rho_growth=10.0, line_search=(1.0, 0.5, 0.25, 0.1), gradient_steps=(0.1,))
+
+
 def default_config(**overrides) -> NMPCConfig:
     """The default :class:`NMPCConfig`, with optional field overrides."""
     return NMPCConfig(**overrides)
+
+
+CONFIG_NAMES = ("accurate", "fast")
+
+
+def named_config(name: str, **overrides) -> NMPCConfig:
+    """``"accurate"`` (:meth:`NMPCConfig.accurate`, the default) or ``"fast"`` (:meth:`NMPCConfig.fast`)."""
+    if name not in CONFIG_NAMES:
+        raise ValueError(f"named_config: unknown configuration {name!r}; choose from {CONFIG_NAMES}")
+    return getattr(NMPCConfig, name)(**overrides)
 
 
 class CostWeights(NamedTuple):
@@ -233,7 +261,8 @@ class Solution(NamedTuple):
     the projected-gradient step of the final AL subproblem (0 at a stationary point);
     d_violation_mm: () max over k = 2..H of max(0, d_C(x_k) - d_max); box_violation: () in
     control units; curvature_violation_rad_s: () max_k max(0, |omega_k| - kappa (|v_k| + eps));
-    start: () index of the start kept (0 intent / warm start, 1 centreline-following).
+    start: () index of the start kept (0 intent / warm start, then the ``starts`` in order; len(starts)
+    + 1 for the braking fallback u = 0, kept only when no start ended feasible and braking is).
     """
 
     u: jax.Array
@@ -334,6 +363,13 @@ def _dist_residual(config: NMPCConfig, d: _Data, comps):
     dm = config.d_max_mm * (1.0 - config.d_backoff)
     delta2 = 0.25 * dm * dm
     return (jnp.sqrt(d2 + delta2) - float(np.sqrt(dm * dm + delta2))) / dm
+
+
+def _G_FEASIBLE(config):
+    """g at d_C = d_max (feasible for the final check) as a float."""
+    dm = config.d_max_mm * (1.0 - config.d_backoff)
+    delta2 = 0.25 * dm * dm
+    return float((np.sqrt(config.d_max_mm**2 + delta2) - np.sqrt(dm * dm + delta2)) / dm)
 
 
 # g at d_C = d_max / 2 (with delta = d_max / 2): (sqrt(1/2) - sqrt(5/4)) / 1.
@@ -563,14 +599,14 @@ def _g_of_d2(config, d2):
 
 
 def _al_many(config, k: _Consts, d: _Data, u, mu, rho):
-    """AL values (C,) and d_C residuals g (C, H - 1) of candidates u (C, H, 2)."""
+    """AL values (C,), d_C residuals g (C, H - 1) and costs J (C,) of candidates u (C, H, 2)."""
     comps = _rollout_many(k, d.x0, u[..., 0], u[..., 1])
     j = jnp.sum(d.rw * (u - d.u_rl) ** 2, axis=(1, 2))
     for i in range(5):
         j = j + jnp.sum(d.sw[:, i] * (comps[i][:, 1:] - d.x_ref[1:, i]) ** 2, axis=1)
     g = _g_of_d2(config, _min_sq_distance(comps[0][:, 2:], comps[1][:, 2:], d.seg))
     al = j + jnp.sum((jnp.maximum(mu + rho * g, 0.0) ** 2 - mu * mu) / (2.0 * rho), axis=1)
-    return al, g
+    return al, g, j
 
 
 def _gauss_newton(config, mats, d: _Data, u, mu, rho):
@@ -626,10 +662,9 @@ def _gauss_newton(config, mats, d: _Data, u, mu, rho):
     both = jac.T @ jnp.concatenate([wvec[:, None] * jac, evec[:, None]], axis=1)  # (2H, 2H + 1)
     rdiag = jnp.broadcast_to(2.0 * d.rw, (h, 2)).reshape(-1)
     grad = both[:, -1] + rdiag * (u - d.u_rl).reshape(-1)
-    hess = both[:, :-1]
-    diag = jnp.diagonal(hess) + rdiag
+    diag = jnp.sum(wvec[:, None] * jac * jac, axis=0) + rdiag  # the diagonal, without a gather
     eye = jnp.eye(2 * h, dtype=dtype)
-    hess = hess + eye * (diag + config.damping * diag + 1e-9 * jnp.max(diag) + 1e-12 - jnp.diagonal(hess))
+    hess = both[:, :-1] + eye * (rdiag + config.damping * diag + 1e-9 * jnp.max(diag) + 1e-12)
     metric = jnp.sum(jnp.abs(hess), axis=1).reshape(h, 2)
     return grad, hess, metric
 
@@ -639,42 +674,53 @@ def _active_projector(config, u, eps, lo, hi):
 
     Per step: the identity inside, I - n n^T on one active edge (unit normal n), 0 at a vertex.
     Edges: the v and omega box and the two curvature lines |omega| = kappa (|v| + eps); v = 0 is not
-    an edge of the union. At v = 0 on a curvature line the step is treated as a vertex.
+    an edge of the union. At v = 0 on a curvature line the step is treated as a vertex. Written edge
+    by edge on (H,) arrays (one fused kernel rather than (H, 6) stacks).
     """
     v, w = u[:, 0], u[:, 1]
     kappa = config.kappa_max_rad_mm
-    span_v = hi[0] - lo[0]
-    span_w = hi[1] - lo[1]
-    tol_v, tol_w = 1e-5 * span_v, 1e-5 * span_w
+    tol_v, tol_w = 1e-5 * (hi[0] - lo[0]), 1e-5 * (hi[1] - lo[1])
     lim = kappa * (jnp.abs(v) + eps)
     sgn = jnp.sign(v)
     one, zero = jnp.ones_like(v), jnp.zeros_like(v)
-    # (H, 6) activity and (H, 6, 2) outward normals (not normalised).
-    act = jnp.stack([v >= hi[0] - tol_v, v <= lo[0] + tol_v, w >= hi[1] - tol_w, w <= lo[1] + tol_w,
-                     w >= lim - tol_w, w <= -lim + tol_w], axis=-1)
-    nv = jnp.stack([one, -one, zero, zero, -kappa * sgn, -kappa * sgn], axis=-1)
-    nw = jnp.stack([zero, zero, one, -one, one, -one], axis=-1)
-    norm = jnp.sqrt(nv * nv + nw * nw)
-    nv, nw = nv / norm, nw / norm
-    first = jnp.arange(6) == jnp.argmax(act, axis=-1)[:, None]  # one-hot, not a gather (XLA:CPU)
-    n1v = jnp.sum(jnp.where(first, nv, 0.0), axis=-1)
-    n1w = jnp.sum(jnp.where(first, nw, 0.0), axis=-1)
+    c_norm = float(1.0 / np.sqrt(1.0 + kappa * kappa))
+    # Activity and outward unit normals of the six edges (a curvature normal is (-kappa sgn v, +-1)
+    # normalised; at v = 0 it is (0, +-1) scaled by c_norm, only its direction matters below).
+    act = [v >= hi[0] - tol_v, v <= lo[0] + tol_v, w >= hi[1] - tol_w, w <= lo[1] + tol_w,
+           w >= lim - tol_w, w <= -lim + tol_w]
+    curv_v = -kappa * sgn * c_norm
+    nv = [one, -one, zero, zero, curv_v, curv_v]
+    nw = [zero, zero, one, -one, one * c_norm, -one * c_norm]
+    # The first active edge's normal (as an argmax over the edges in order).
+    n1v, n1w, found = zero, zero, jnp.zeros_like(v, dtype=bool)
+    for i in range(6):
+        take = act[i] & ~found
+        n1v = jnp.where(take, nv[i], n1v)
+        n1w = jnp.where(take, nw[i], n1w)
+        found = found | act[i]
+    # Renormalise (the curvature normal at v = 0 is not a unit vector above).
+    norm = jnp.sqrt(n1v * n1v + n1w * n1w)
+    n1v = jnp.where(found, n1v / jnp.where(found, norm, 1.0), 0.0)
+    n1w = jnp.where(found, n1w / jnp.where(found, norm, 1.0), 0.0)
     # A vertex when two active normals point in different directions (parallel ones, like both
     # omega bounds of a zero-width box, fix one direction only); the pinch at v = 0 counts as one.
-    cross = jnp.abs(n1v[:, None] * nw - n1w[:, None] * nv)
-    vertex = jnp.any(act & (cross > 1e-6), axis=-1) | ((v == 0.0) & (act[:, 4] | act[:, 5]))
-    any_active = jnp.any(act, axis=-1)
-    n = jnp.stack([n1v, n1w], axis=-1)
-    eye = jnp.eye(2, dtype=u.dtype)
-    p_edge = eye - n[:, :, None] * n[:, None, :]
-    return jnp.where(vertex[:, None, None], 0.0 * eye, jnp.where(any_active[:, None, None], p_edge, eye))
+    vertex = (v == 0.0) & (act[4] | act[5])
+    for i in range(6):
+        cross = jnp.abs(n1v * nw[i] - n1w * nv[i])
+        vertex = vertex | (act[i] & (cross > 1e-6 * jnp.sqrt(nv[i] * nv[i] + nw[i] * nw[i])))
+    keep = jnp.where(vertex, 0.0, 1.0)
+    p_vv = keep * (1.0 - n1v * n1v)
+    p_vw = keep * (-n1v * n1w)
+    p_ww = keep * (1.0 - n1w * n1w)
+    return jnp.stack([jnp.stack([p_vv, p_vw], -1), jnp.stack([p_vw, p_ww], -1)], -2)
 
 
 def _newton_step(config, k: _Consts, d: _Data, u, mu, rho, eps, lo, hi):
     """One projected Gauss-Newton iteration (see :func:`_run_newton`).
 
-    Returns (u_next, g_next (H - 1,) d_C residuals at u_next, stat ()): ``stat`` is the D-norm of the
-    projected-gradient (Cauchy) step at u, 0 at a stationary point of the AL subproblem.
+    Returns (u_next, g_next (H - 1,) d_C residuals and j_next () cost at u_next, stat ()): ``stat`` is
+    the D-norm of the projected-gradient (Cauchy) step at u, 0 at a stationary point of the AL
+    subproblem.
     """
     dtype = u.dtype
     h = config.horizon
@@ -683,7 +729,7 @@ def _newton_step(config, k: _Consts, d: _Data, u, mu, rho, eps, lo, hi):
     gs = jnp.asarray(config.gradient_steps, dtype)
     grad, hess, metric = _gauss_newton(config, None, d, u, mu, rho)
     g2 = grad.reshape(h, 2)
-    u_c = project(u - g2 / metric, lo, hi, kappa, eps, metric)
+    u_c = project_fused(u - g2 / metric, lo, hi, kappa, eps, metric)
     s_c = (u_c - u).reshape(-1)
     stat = jnp.sqrt(jnp.sum(metric * (u_c - u) ** 2))
     proj = _active_projector(config, u_c, eps, lo, hi)  # (H, 2, 2)
@@ -702,13 +748,14 @@ def _newton_step(config, k: _Consts, d: _Data, u, mu, rho, eps, lo, hi):
     # evaluated at once and the lowest AL value kept: monotone descent.
     raw = jnp.concatenate([u_c[None] + ts[:, None, None] * step[None],
                            u[None] - gs[:, None, None] * g2[None] / metric[None]], axis=0)
-    cands = jnp.concatenate([u[None], u_c[None], project(raw, lo, hi, kappa, eps, metric[None])], axis=0)
-    vals, gvals = _al_many(config, k, d, cands, mu, rho)
+    cands = jnp.concatenate([u[None], u_c[None], project_fused(raw, lo, hi, kappa, eps, metric[None])], axis=0)
+    vals, gvals, jvals = _al_many(config, k, d, cands, mu, rho)
     vals = jnp.where(jnp.isfinite(vals), vals, jnp.inf)
     best = jnp.arange(cands.shape[0]) == jnp.argmin(vals)
     u_next = jnp.sum(jnp.where(best[:, None, None], cands, 0.0), axis=0)
     g_next = jnp.sum(jnp.where(best[:, None], gvals, 0.0), axis=0)
-    return u_next, g_next, stat
+    j_next = jnp.sum(jnp.where(best, jvals, 0.0))
+    return u_next, g_next, j_next, stat
 
 
 def _schedule(config: NMPCConfig):
@@ -745,35 +792,49 @@ def _run_newton(config, k: _Consts, d: _Data, u, mu, lo, hi):
     control set shrinks from round to round) are a scan of their own that first projects the current
     point onto the round's set (in the R-norm); the later rounds keep the true set.
 
-    Returns (u, mu, stat): the controls, the updated multipliers and the stationarity measure of the
-    last iteration (see :func:`_newton_step`).
+    Also kept: the feasible iterate (d_C <= d_max everywhere, true control set) of lowest cost seen,
+    the start included, so that a start that was feasible is not lost when the AL later stalls outside
+    the tube.
+
+    Returns (u, mu, stat, u_feasible): the controls, the updated multipliers, the stationarity measure
+    of the last iteration (see :func:`_newton_step`) and that feasible iterate (the start if none).
     """
     dtype = u.dtype
     eps_s, end_s = _schedule(config)
     n_open = sum(config.homotopy_iterations or config.inner_iterations for _ in range(config.homotopy_rounds))
     kappa = config.kappa_max_rad_mm
 
+    g_ok = _G_FEASIBLE(config)
+
+    def keep(u, g, j, u_keep, j_keep, eps):
+        # The feasible point of lowest cost seen (d_C <= d_max, and in the true control set).
+        ok = (jnp.max(g) <= g_ok) & (eps == config.eps_mm_s) & (j < j_keep)
+        return jnp.where(ok, u, u_keep), jnp.where(ok, j, j_keep)
+
     def body(carry, xs, opened):
-        u, mu, rho, _ = carry
+        u, mu, rho, _, u_keep, j_keep = carry
         eps, end = xs
         if opened:
-            u = project(u, lo, hi, kappa, eps, d.r)
-        u, g, stat = _newton_step(config, k, d, u, mu, rho, eps, lo, hi)
+            u = project_fused(u, lo, hi, kappa, eps, d.r)
+        u, g, j, stat = _newton_step(config, k, d, u, mu, rho, eps, lo, hi)
+        u_keep, j_keep = keep(u, g, j, u_keep, j_keep, eps)
         mu_up = jnp.clip(mu + rho * g, 0.0, config.multiplier_max)
         # Stiffen only the constraints still violated (by more than 1e-4 in g units, ~1e-4 d_max).
         rho_up = jnp.where(g > 1e-4, jnp.minimum(rho * config.rho_growth, config.rho_max), rho)
-        return (u, jnp.where(end, mu_up, mu), jnp.where(end, rho_up, rho), stat), None
+        return (u, jnp.where(end, mu_up, mu), jnp.where(end, rho_up, rho), stat, u_keep, j_keep), None
 
     rho = jnp.full(mu.shape, config.rho_init, dtype)
-    carry = (u, mu, rho, jnp.zeros((), dtype))
+    _, g0, j0 = _al_many(config, k, d, u[None], mu, rho)
+    u_keep, j_keep = keep(u, g0[0], j0[0], u, jnp.asarray(jnp.inf, dtype), jnp.asarray(config.eps_mm_s, dtype))
+    carry = (u, mu, rho, jnp.zeros((), dtype), u_keep, j_keep)
     xs = (jnp.asarray(eps_s, dtype), jnp.asarray(end_s))
     if n_open:
         carry, _ = jax.lax.scan(functools.partial(body, opened=True), carry, jax.tree.map(lambda a: a[:n_open], xs),
                                 unroll=config.scan_unroll)
-        carry = (project(carry[0], lo, hi, kappa, config.eps_mm_s, d.r),) + carry[1:]
+        carry = (project_fused(carry[0], lo, hi, kappa, config.eps_mm_s, d.r),) + carry[1:]
     carry, _ = jax.lax.scan(functools.partial(body, opened=False), carry, jax.tree.map(lambda a: a[n_open:], xs),
                             unroll=config.scan_unroll)
-    return carry[0], carry[1], carry[3]
+    return carry[0], carry[1], carry[3], carry[4]
 
 
 def solve(
@@ -829,16 +890,22 @@ def solve(
     starts = [u_first]
     for name in config.starts:
         starts.append(_extra_start(config, name, x0, u_rl, x_ref))
-    u0 = project(jnp.stack(starts), lo, hi, kappa, eps, r_metric)
+    u0 = project_fused(jnp.stack(starts), lo, hi, kappa, eps, r_metric)
     mu0 = jnp.broadcast_to(mu0, (len(starts), h - 1))
 
     if config.method == "fista":
         return _solve_fista(config, mats, d, u0, mu0, lo, hi)
     k = _consts(h, config.dt_s, config.smoothing)
     if len(starts) == 1:  # no vmap over a single start
-        u_all, mu_all, stat_all = (a[None] for a in _run_newton(config, k, d, u0[0], mu0[0], lo, hi))
+        out = [a[None] for a in _run_newton(config, k, d, u0[0], mu0[0], lo, hi)]
     else:
-        u_all, mu_all, stat_all = jax.vmap(lambda uu, mm: _run_newton(config, k, d, uu, mm, lo, hi))(u0, mu0)
+        out = jax.vmap(lambda uu, mm: _run_newton(config, k, d, uu, mm, lo, hi))(u0, mu0)
+    # Each start's final point and the feasible iterate it kept, and braking (u = 0, admissible: a
+    # fallback that keeps the tip inside wherever stopping does); the selection below checks them all.
+    n_s = len(starts)
+    u_all = jnp.concatenate([out[0], out[3], jnp.zeros((1, h, 2), dtype)], axis=0)
+    mu_all = jnp.concatenate([out[1], out[1], out[1][:1]], axis=0)
+    stat_all = jnp.concatenate([out[2], out[2], out[2][:1]], axis=0)
 
     # Cost and d_C violation (all segments) of every start's result: one batched rollout.
     comps = _rollout_many(k, x0, u_all[..., 0], u_all[..., 1])
@@ -851,7 +918,7 @@ def solve(
     feasible = viol_all <= 1e-3 * config.d_max_mm
     key = jnp.where(jnp.any(feasible), jnp.where(feasible, j_all, jnp.inf), viol_all)
     best = jnp.argmin(key)
-    onehot = jnp.arange(len(starts)) == best
+    onehot = jnp.arange(2 * n_s + 1) == best
     pick = lambda a: jnp.sum(jnp.where(onehot.reshape((-1,) + (1,) * (a.ndim - 1)), a, 0), axis=0)  # noqa: E731
     u = pick(u_all)
     x = jnp.stack([pick(c) for c in comps], axis=-1)
@@ -864,7 +931,7 @@ def solve(
         d_violation_mm=pick(viol_all),
         box_violation=jnp.max(box_violation(u, lo, hi)),
         curvature_violation_rad_s=jnp.max(curvature_violation(u, kappa, eps)),
-        start=best,
+        start=jnp.where(best == 2 * n_s, n_s, best % n_s),
     )
 
 
@@ -914,6 +981,9 @@ def solve_batch(config, x0, u_rl, x_ref, path_xy, warm=None, weights=None) -> So
 __all__ = [
     "NMPCConfig",
     "default_config",
+    "named_config",
+    "CONFIG_NAMES",
+    "FAST_SETTINGS",
     "CostWeights",
     "cost_weights",
     "WarmStart",
