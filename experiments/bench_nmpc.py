@@ -3,26 +3,38 @@
 Builds random feasible instances (curved centrelines, tips inside the tube, intents that are fine,
 that break the curvature limit, or that would leave the tube), solves the *same* discretised
 problem with CasADi nlpsol / IPOPT (multiple shooting, tol 1e-6, exact Hessian) and with
-:func:`endojax.control.nmpc.solve`, and reports the cost gap, constraint violations and time per
-solve. Both costs are evaluated by the same float64 objective.
+:func:`endojax.control.nmpc.solve`, and reports, for each named configuration (``--configs``,
+default ``accurate,fast``; see ``nmpc.named_config``):
+
+* cold quality: cost gap to IPOPT and constraint violations on the instances (one cold solve each);
+* warm-started receding-horizon sequences (``--sequences`` x ``--steps``): the first solve of each
+  by the accurate configuration (an episode start), the rest by this configuration warm-started
+  from the shifted previous solution, the kinematic model as the plant and a drifting intent; every
+  solve compared with IPOPT on the same problem (needs casadi);
+* time of one receding-horizon step (reference + warm-started solve + shift, one jitted batch) per
+  ``--batches`` size; batch 1 is the single-solve latency (median and min).
 
 The problem is non-convex (heading, the two-sided control set, the tube) and IPOPT's answer depends
-on its initial guess, so the reference is the best feasible IPOPT solution over the same three
-kinds of initial guess our solver starts from (the projected intent repeated, u = 0, the
-centreline-following controls).
+on its initial guess, so the reference is the best feasible IPOPT solution over three kinds of
+initial guess (the projected intent repeated, u = 0, the centreline-following controls).
 
-    python experiments/bench_nmpc.py --out benchmarks/                     # CPU, with IPOPT
-    python experiments/bench_nmpc.py --no-ipopt --reference benchmarks/nmpc_ipopt_reference.json \
-        --batches 1,4096 --out OUT/                                         # GPU machine (no casadi)
+CPU (with casadi; also writes the per-instance reference costs nmpc_ipopt_reference.json):
 
-Writes ``nmpc_<device>.json`` and ``.md`` into --out (and, with IPOPT, the per-instance reference
-costs ``nmpc_ipopt_reference.json``, which a run without casadi uses for the cost gap).
+    python experiments/bench_nmpc.py --out benchmarks/
+
+GPU machine (no casadi: cold gaps against the CPU's reference file, warm sequences without an
+IPOPT reference; two configurations x batches 1 and 4096, a few minutes with compiles):
+
+    PYTHONUNBUFFERED=1 python experiments/bench_nmpc.py --no-ipopt --reference benchmarks/nmpc_ipopt_reference.json --batches 1,4096 --out $OUT/bench
+
+Writes ``nmpc_<device>.json`` and ``.md`` into --out.
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
+import functools
 import json
 import os
 import platform
@@ -319,6 +331,7 @@ def single_start_gap(j_start, j_best):
     return np.where(np.isfinite(j_start), cost_gap(np.where(np.isfinite(j_start), j_start, 0.0), j_best), 1e9)
 
 
+@functools.lru_cache(maxsize=None)
 def step_fn(config, dtype=jnp.float32):
     """jit of one receding-horizon step for a batch: reference trajectory, warm-started solve, shift.
 
@@ -330,7 +343,7 @@ def step_fn(config, dtype=jnp.float32):
         sol = nmpc.solve(config, x0, url, x_ref, path, warm, w)
         return sol, nmpc.shift(sol)
 
-    return jax.jit(jax.vmap(one))
+    return jax.jit(jax.vmap(one), compiler_options=nmpc.compiler_options())
 
 
 def cold_batch(config, b, dtype=jnp.float32):
@@ -507,7 +520,8 @@ def bench_config(name, config, inst, args, batches, j_ref, ok, have_ipopt):
     # Warm-started receding-horizon sequences.
     if args.sequences > 0 and args.steps > 0:
         n_seq = min(args.sequences, args.instances, big)
-        probs, u_seq, secs = run_sequence(config, f, big, inst, n_seq, args.steps, args.seed)
+        f_first = step_fn(nmpc.named_config("accurate", **{k: getattr(config, k) for k in PROBLEM_FIELDS}))
+        probs, u_seq, secs = run_sequence(config, f, big, inst, n_seq, args.steps, args.seed, f_first)
         j_s, box_s, curv_s, dc_s = evaluate(config, probs, u_seq)
         seq = {"sequences": n_seq, "steps": args.steps, "problems": int(len(j_s)),
                "batch_of_the_compiled_step": big, "ms_per_step_at_that_batch": 1e3 * float(np.median(secs[1:])) if args.steps > 1 else None,
@@ -563,7 +577,8 @@ def main(argv=None):
     ap.add_argument("--horizon", type=int, default=20)
     ap.add_argument("--instances", type=int, default=200)
     ap.add_argument("--configs", type=str, default="accurate,fast",
-                    help="comma list of named configurations (nmpc.named_config: accurate, fast)")
+                    help="comma list of named configurations (nmpc.named_config: accurate, fast), each optionally "
+                         "with overrides, e.g. fast:scan_unroll=10")
     ap.add_argument("--batches", type=str, default="1,64,256", help="batch sizes to time (comma list)")
     ap.add_argument("--points", type=int, default=32, help="centreline polyline points M")
     ap.add_argument("--sequences", type=int, default=40, help="warm-started receding-horizon sequences (0: none)")
@@ -580,7 +595,7 @@ def main(argv=None):
 
     names = [n for n in args.configs.split(",") if n]
     overrides = parse_overrides(args.set)
-    configs = {n: nmpc.named_config(n, horizon=args.horizon, **overrides) for n in names}
+    configs = {n: config_from_spec(n, horizon=args.horizon, **overrides) for n in names}
     problem = lambda c: {k: v for k, v in vars(c).items() if k in PROBLEM_FIELDS}  # noqa: E731
     base = configs[names[0]]
     if any(problem(c) != problem(base) for c in configs.values()):
@@ -661,6 +676,12 @@ def main(argv=None):
         fh.write(markdown(result))
     print(f"wrote {stem}.json and {stem}.md ({result['wall_s']:.0f} s)")
     return result
+
+
+def config_from_spec(spec: str, **overrides) -> nmpc.NMPCConfig:
+    """A configuration from ``name`` or ``name:key=value:key=value`` (nmpc.named_config + overrides)."""
+    name, *items = spec.split(":")
+    return nmpc.named_config(name, **{**overrides, **parse_overrides(items)})
 
 
 # The fields that define the optimisation problem (the rest are solver settings).

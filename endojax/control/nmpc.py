@@ -188,8 +188,7 @@ class NMPCConfig:
 
 
 # Solver settings of NMPCConfig.fast() (the problem fields keep their defaults).
-FAST_SETTINGS = dict(starts=(), homotopy_rounds=0, outer_iterations=3, inner_iterations=2, rho_init=100.0,
-                     rho_growth=10.0, line_search=(1.0, 0.5, 0.25, 0.1), gradient_steps=(0.1,))
+FAST_SETTINGS = dict(starts=(), homotopy_rounds=0, outer_iterations=5, inner_iterations=2)
 
 
 def default_config(**overrides) -> NMPCConfig:
@@ -198,6 +197,14 @@ def default_config(**overrides) -> NMPCConfig:
 
 
 CONFIG_NAMES = ("accurate", "fast")
+
+
+def compiler_options(backend: str | None = None) -> dict:
+    """XLA options for ``jax.jit(..., compiler_options=...)`` of a solve: on CPU, no XNNPACK ("ynn")
+    fusions (its kernels for these tiny products cost more per call than XLA's own: about 15-20% of a
+    fast solve measured on the 2-core Xeon); nothing elsewhere. Optional: results are the same."""
+    backend = backend or jax.default_backend()
+    return {"xla_cpu_experimental_ynn_fusion_type": ""} if backend == "cpu" else {}
 
 
 def named_config(name: str, **overrides) -> NMPCConfig:
@@ -734,8 +741,9 @@ def _newton_step(config, k: _Consts, d: _Data, u, mu, rho, eps, lo, hi):
     stat = jnp.sqrt(jnp.sum(metric * (u_c - u) ** 2))
     proj = _active_projector(config, u_c, eps, lo, hi)  # (H, 2, 2)
     g_c = grad + hess @ s_c
-    # P H P + (I - P) with P block-diagonal (2 x 2 blocks), as dense products (cheaper on XLA:CPU
-    # than a block einsum); symmetric positive definite (H is damped), so a Cholesky solve.
+    # P H P + (I - P) with P block-diagonal (2 x 2 blocks), as dense products (no slower on XLA:CPU
+    # than the elementwise block form, and cheaper than a block einsum); symmetric positive definite
+    # (H is damped), so a Cholesky solve.
     p_big = jnp.einsum("kab,km->kamb", proj, jnp.eye(h, dtype=dtype)).reshape(2 * h, 2 * h)
     a = p_big @ hess @ p_big + (jnp.eye(2 * h, dtype=dtype) - p_big)
     rhs = -(p_big @ g_c)
@@ -982,6 +990,7 @@ __all__ = [
     "NMPCConfig",
     "default_config",
     "named_config",
+    "compiler_options",
     "CONFIG_NAMES",
     "FAST_SETTINGS",
     "CostWeights",
