@@ -74,3 +74,27 @@ def test_bad_config_refused():
         make_arch(ArchConfig(arch_type="III"))
     with pytest.raises(VesselError, match="scale_z must be > 0"):
         make_arch(ArchConfig(scale_z=0.0))
+
+
+@pytest.mark.parametrize("arch_type", ARCH_TYPES)
+def test_neighbouring_great_vessels_are_separate_lumens(arch_type):
+    """The LSA's lumen stays MIN_SEPTUM_MM clear of the next vessel along the arch (no figure-8 double lumen).
+
+    Type I seed 0 (the default arch) overlapped by 0.8 mm before the check, and every pushed wire hooked the
+    knife-edge septum between the two lumens 5 mm above the aortic roof (docs/training.md).
+    """
+    from endojax.anatomy.arch import MIN_SEPTUM_MM, septum_mm
+
+    for seed in range(6):
+        by = {b.name: b for b in arch_branches(ArchConfig(arch_type=arch_type, seed=seed))[0]}
+        neighbour = by["lcca"] if by["lcca"].parent == "aorta" else by["bct"]
+        assert septum_mm(by["lsa"], neighbour, by["aorta"]) >= MIN_SEPTUM_MM
+    if arch_type == "I":  # the unchecked layout of the default arch really overlaps: the check is not vacuous
+        by = {b.name: b for b in arch_branches(ArchConfig())[0]}
+        lsa, aorta = by["lsa"], by["aorta"]
+        k = lsa.parent_index + 1  # where the jittered ostium fell before the LSA was moved
+        from endojax.anatomy.vessel import Branch
+
+        unmoved = Branch("lsa", lsa.points_mm - aorta.points_mm[lsa.parent_index] + aorta.points_mm[k], lsa.radii_mm,
+                         parent="aorta", parent_index=k)
+        assert septum_mm(unmoved, by["lcca"], aorta) < 0.0

@@ -24,7 +24,12 @@ Redheuil et al., J Am Coll Cardiol 2011, 58(12):1262-1270.
 `scale_xy` scales the image-plane extent (x, y), `scale_z` the depth, `scale_diameter` all
 radii, and `jitter_mm` perturbs spline control points and ostium positions. Everything is
 fully determined by (arch_type, seed, scales, jitter). Generation is host-side numpy (about
-a millisecond per arch); `make_bank` stacks N arches into arrays that `vmap` can index.
+20 ms per arch on a 2-core CPU, most of it the septum check below); `make_bank` stacks N arches into
+arrays that `vmap` can index.
+
+Neighbouring great vessels keep separate lumens: if the jittered LSA ostium lands so close to the next
+vessel along the arch that their lumens come within `MIN_SEPTUM_MM` (two arterial walls) of each other
+outside the aorta, the LSA is moved down the aorta a centreline node (5 mm) at a time (`septum_mm`).
 """
 
 from __future__ import annotations
@@ -35,7 +40,7 @@ from typing import Sequence
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from endojax.anatomy.vessel import Branch, Target, VesselError, VesselTree, stack_trees
+from endojax.anatomy.vessel import Branch, Target, VesselError, VesselTree, _round_cone_sdf_np, stack_trees
 
 ARCH_TYPES = ("I", "II", "IV")
 TARGET_NAMES = ("bct", "rcca", "rsa", "lcca", "lsa")
@@ -86,6 +91,11 @@ _LSA = (np.array([[0, 0, 0], [3, 16, 1], [12, 32, 2], [28, 38, 3], [50, 30, 4]],
 _OSTIUM_OFFSET = {"lsa": -24.0, "lcca": -8.0, "bct": 12.0}
 # Target positions: arc along the named branch from its origin (mm); None = 70% of the BCT.
 _TARGET_ARC = {"bct": None, "rcca": 40.0, "rsa": 30.0, "lcca": 45.0, "lsa": 35.0}
+# Least wall-to-wall distance (mm) between the lumens of two neighbouring great vessels outside the aorta: their
+# two arterial walls. The LSA and LCCA rise side by side for their first ~20 mm, and the jittered ostia can land
+# closer than that (default arch before this check: the lumens overlapped by 0.8 mm up to 5 mm above the aortic
+# roof, a figure-8 double lumen whose knife-edge septum hooked every pushed wire; docs/training.md).
+MIN_SEPTUM_MM = 2.0
 
 
 def _spline(ctrl: np.ndarray, radii: np.ndarray, spacing_mm: float) -> tuple[np.ndarray, np.ndarray]:
@@ -152,6 +162,7 @@ def arch_branches(config: ArchConfig = ArchConfig()) -> tuple[list[Branch], list
         k = int(np.argmin(np.abs(bct_arc - along)))
         branches.append(branch("lcca", _LCCA_FROM_BCT, bct.points_mm[k], "bct", k))
     branches.append(branch("lsa", _LSA, aorta_pts[ostium["lsa"]], "aorta", ostium["lsa"]))
+    branches = _separate_ostia(branches)
 
     bct_len = float(np.sum(np.linalg.norm(np.diff(bct.points_mm, axis=0), axis=1)))
     targets = []
@@ -160,6 +171,48 @@ def arch_branches(config: ArchConfig = ArchConfig()) -> tuple[list[Branch], list
         a = 0.7 * bct_len if a is None else a * config.scale_xy
         targets.append(Target(name, name, a, config.reach_radius_mm))
     return branches, targets
+
+
+def septum_mm(a: Branch, b: Branch, parent: Branch) -> float:
+    """Least wall-to-wall distance (mm) between the lumens of branches a and b outside `parent`'s lumen.
+
+    Sampled along a's centreline (6 points per segment): b's lumen SDF there minus a's radius, over the points
+    that lie outside the parent's lumen. Negative: the two lumens overlap (one double lumen).
+    """
+    def union_sdf(p, br):
+        pts, r = br.points_mm, br.radii_mm
+        return np.min([_round_cone_sdf_np(p, pts[k], pts[k + 1], r[k], r[k + 1]) for k in range(len(pts) - 1)], axis=0)
+
+    t = np.linspace(0.0, 1.0, 6)[:-1]
+    pa, ra = a.points_mm, a.radii_mm
+    p = (pa[:-1, None] + t[None, :, None] * (pa[1:] - pa[:-1])[:, None]).reshape(-1, 3)
+    r = (ra[:-1, None] + t[None, :] * (ra[1:] - ra[:-1])[:, None]).reshape(-1)
+    outside = union_sdf(p, parent) > 0.0
+    if not outside.any():
+        return np.inf
+    return float(np.min(union_sdf(p[outside], b) - r[outside]))
+
+
+def _separate_ostia(branches: list[Branch]) -> list[Branch]:
+    """Moves the LSA's ostium down the aorta, a node at a time, until it is MIN_SEPTUM_MM clear of its neighbour.
+
+    The neighbour is the next vessel along the arch (the LCCA in type I, the BCT otherwise). The LSA keeps its
+    (jittered) shape and is translated with its origin, so no random draw changes and arches that already
+    satisfy the septum are unchanged.
+    """
+    by = {b.name: i for i, b in enumerate(branches)}
+    aorta = branches[by["aorta"]]
+    lsa = branches[by["lsa"]]
+    neighbour = branches[by["lcca"]] if branches[by["lcca"]].parent == "aorta" else branches[by["bct"]]
+    k = lsa.parent_index
+    while septum_mm(lsa, neighbour, aorta) < MIN_SEPTUM_MM:
+        if k == 1:
+            raise VesselError(f"arch: no LSA ostium {MIN_SEPTUM_MM} mm clear of the {neighbour.name}")
+        k -= 1
+        pts = lsa.points_mm - aorta.points_mm[lsa.parent_index] + aorta.points_mm[k]
+        lsa = Branch("lsa", pts, lsa.radii_mm, parent="aorta", parent_index=k)
+    branches[by["lsa"]] = lsa
+    return branches
 
 
 def default_arch() -> VesselTree:
