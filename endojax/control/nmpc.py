@@ -21,20 +21,28 @@ Solver (fixed work, so it jits, vmaps and differentiates; ``method="newton"``, t
   ``(1 / (2 rho)) sum_k (max(0, mu_k + rho g_k)^2 - mu_k^2)``, and after each round
   ``mu_k <- clip(mu_k + rho_k g_k, 0, multiplier_max)`` and ``rho_k <- min(rho_growth rho_k, rho_max)``
   where g_k > 1e-4 (per-constraint penalties);
-* in each round ``inner_iterations`` projected Gauss-Newton iterations (:func:`_run_newton`): an
-  O(H^2) closed-form Gauss-Newton model (:func:`_gauss_newton`), a projected-gradient Cauchy point
-  in the model's Gershgorin diagonal, a Newton step in the subspace left free by the control
-  constraints active there (per step: free, along one edge, fixed), and a parallel line search
-  over a few step lengths (all candidates evaluated at once, the lowest AL value kept: monotone);
+* in each round ``inner_iterations`` projected Gauss-Newton iterations (:func:`_run_newton`, one
+  flat ``lax.scan`` over all rounds): a closed-form Gauss-Newton model (:func:`_gauss_newton`, one
+  product ``J^T [W J | e]``), a projected-gradient Cauchy point in the model's Gershgorin diagonal,
+  a Newton step in the subspace left free by the control constraints active there (per step: free,
+  along one edge, fixed; one Cholesky solve), and a parallel line search over a few step lengths
+  (all candidates evaluated at once, the lowest AL value kept: monotone);
 * control constraints exact at every iterate by projection
-  (:func:`~endojax.control.projection.project`, in the diagonal metric);
+  (:func:`~endojax.control.projection.project_fused`, equal to ``project``, in the diagonal metric);
 * eps homotopy (``homotopy_rounds``): the first rounds use a control set whose pinch at v = 0 is
   opened (see :func:`_homotopy_eps`), so v_k can change sign; the later rounds use the true set;
 * multi-start (``starts``): from the intent (or the warm start), the centreline-following controls,
-  u = 0 and a retracting intent at once (vmapped); the feasible result (d_C to 1e-3 d_max) of lowest
-  cost is kept, else the least violating one. The problem is non-convex (heading, the two-sided
-  control set, the tube), and these starts reach different local minima;
+  u = 0 and a retracting intent at once (vmapped; a single start is not vmapped). Each start keeps
+  the feasible iterate of lowest cost it has seen; among the starts' final points, those iterates
+  and braking (u = 0) the feasible one (d_C to 1e-3 d_max) of lowest cost is kept, else the least
+  violating one. The problem is non-convex (heading, the two-sided control set, the tube), and these
+  starts reach different local minima;
 * warm start: :func:`shift` drops the executed u_0 and shifts controls and multipliers.
+
+Two named settings (:func:`named_config`): ``NMPCConfig.accurate()`` (the default: 4 starts x 64
+iterations, for cold solves) and ``NMPCConfig.fast()`` (1 start x 10 iterations, for consecutive
+warm-started solves along a rollout). The code is written for few XLA ops (see the projected
+Newton section below): on CPU a solve of this size costs about a kernel launch per op.
 
 ``method="fista"`` keeps the earlier first-order solver (FISTA with adaptive restart in the same
 diagonal metric, ``step_scale``/``step_growth``): cheaper iterations, but it needs hundreds of
