@@ -556,6 +556,11 @@ def bench_config(name, config, inst, args, batches, j_ref, ok, have_ipopt):
         rows.append({"batch": int(b), "ms_per_step": 1e3 * sec, "ms_per_step_min": 1e3 * sec_min,
                      "us_per_solve": 1e6 * sec / b, "compile_and_first_call_s": first, "repeats": n_rep,
                      "load_average": os.getloadavg()[0]})
+        if b == 1 and have_ipopt and args.interleaved > 0:
+            rows[-1]["interleaved_with_ipopt"] = interleaved_timing(config, fb, (*xs, warm, w), inst, args)
+            it_ = rows[-1]["interleaved_with_ipopt"]
+            print(f"  interleaved with IPOPT (same load): ours {it_['ours_ms_median']:.3f} ms, IPOPT "
+                  f"{it_['ipopt_ms_median']:.2f} ms (from u = 0): IPOPT / ours = {it_['ratio_of_medians']:.1f}", flush=True)
         print(f"  batch {b:5d}: {1e3 * sec:10.3f} ms per step (min {1e3 * sec_min:.3f}), {1e6 * sec / b:9.2f} us per "
               f"solve ({n_rep} repeats; compile + first call {first:.1f} s; load {os.getloadavg()[0]:.1f})", flush=True)
     out["batches"] = rows
@@ -564,6 +569,26 @@ def bench_config(name, config, inst, args, batches, j_ref, ok, have_ipopt):
         out["ours_single_ms"] = single[0]["ms_per_step"]
         out["ours_single_ms_min"] = single[0]["ms_per_step_min"]
     return out
+
+
+def interleaved_timing(config, f, args_f, inst, args):
+    """Our single solve and one IPOPT solve (from u = 0, of instance i) alternately, ``args.interleaved``
+    times each, so that both see the same machine load; medians and their ratio."""
+    ref = IpoptReference(config, args.points)
+    guesses = initial_guesses(config, inst)
+    ours, theirs = [], []
+    for r in range(args.interleaved):
+        i = r % inst["x0"].shape[0]
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*args_f))
+        ours.append(time.perf_counter() - t0)
+        _, _, dt = ref.solve(inst["x0"][i], inst["u_rl"][i], inst["x_ref"][i], inst["path"][i], inst["lam"][i],
+                             guesses[1, i])
+        theirs.append(dt)
+    return {"pairs": int(args.interleaved), "ours_ms_median": 1e3 * float(np.median(ours)),
+            "ipopt_ms_median": 1e3 * float(np.median(theirs)), "ipopt_start": "u = 0",
+            "ratio_of_medians": float(np.median(theirs) / np.median(ours)),
+            "load_average": os.getloadavg()[0]}
 
 
 def _total_iterations(config):
@@ -583,6 +608,8 @@ def main(argv=None):
     ap.add_argument("--points", type=int, default=32, help="centreline polyline points M")
     ap.add_argument("--sequences", type=int, default=40, help="warm-started receding-horizon sequences (0: none)")
     ap.add_argument("--steps", type=int, default=8, help="solves per sequence (the first cold)")
+    ap.add_argument("--interleaved", type=int, default=100,
+                    help="single-solve timing: this many (ours, IPOPT) pairs alternately, under the same load (0: none)")
     ap.add_argument("--no-ipopt", action="store_true", help="skip CasADi/IPOPT (e.g. on a GPU machine without casadi)")
     ap.add_argument("--reference", type=str, default="",
                     help="with --no-ipopt: per-instance IPOPT costs (nmpc_ipopt_reference.json) for the cost gap")
@@ -738,7 +765,14 @@ def markdown(r) -> str:
             "")
     if all("ours_single_ms" in c for c in C):
         row("single solve (ms, median / min)", lambda c: f"{c['ours_single_ms']:.3f} / {c['ours_single_ms_min']:.3f}",
-            f"< 0.5 and <= IPOPT / 10 (IPOPT {ipms})")
+            f"< 0.5 (IPOPT {ipms} median of the reference solves)")
+    if all("interleaved_with_ipopt" in c["batches"][0] for c in C if c["batches"] and c["batches"][0]["batch"] == 1) \
+            and all(c["batches"] and c["batches"][0]["batch"] == 1 for c in C):
+        row("single solve interleaved with IPOPT (u = 0 start): ours / IPOPT ms, IPOPT / ours",
+            lambda c: "{:.3f} / {:.2f}, {:.1f}x".format(c["batches"][0]["interleaved_with_ipopt"]["ours_ms_median"],
+                                                        c["batches"][0]["interleaved_with_ipopt"]["ipopt_ms_median"],
+                                                        c["batches"][0]["interleaved_with_ipopt"]["ratio_of_medians"]),
+            ">= 10x")
     for b in [row_["batch"] for row_ in C[0]["batches"] if row_["batch"] != 1]:
         def cell(c, b=b):
             x = [q for q in c["batches"] if q["batch"] == b]
