@@ -175,6 +175,24 @@ def test_named_configs_and_fast_config_constraints_hold():
         warm = jax.vmap(nmpc.shift)(sol)
 
 
+def test_keep_starts_prunes_after_the_homotopy_rounds():
+    # keep_starts = 2: all starts through the homotopy rounds, the best two after; constraints still
+    # exact, and the reported start is one of the original starts (or the braking fallback).
+    cfg = SMALL.replace(keep_starts=2, outer_iterations=4, homotopy_rounds=1)
+    rng = np.random.default_rng(6)
+    n = 8
+    paths = _arc_paths(rng, n)
+    x0 = _on_path_states(rng, paths)
+    u_rl = rng.uniform([-45.0, -4.0], [45.0, 4.0], (n, 2))
+    sol, _ = _solve(cfg, jnp.asarray(x0), jnp.asarray(u_rl), jnp.asarray(paths))
+    u = np.asarray(sol.u)
+    assert np.all(u >= cfg.u_min - 1e-9) and np.all(u <= cfg.u_max + 1e-9)
+    assert (np.abs(u[..., 1]) - cfg.kappa_max_rad_mm * (np.abs(u[..., 0]) + cfg.eps_mm_s)).max() <= 1e-9
+    assert np.all(np.asarray(sol.start) >= 0) and np.all(np.asarray(sol.start) <= 1 + len(cfg.starts))
+    d = np.asarray(jax.vmap(K.distance_to_polyline)(sol.x[:, 2:, :2], jnp.asarray(paths)))
+    assert d.max() <= cfg.d_max_mm * (1 + 1e-3)
+
+
 def test_gauss_newton_model_matches_the_residual_jacobian():
     # The structured O(H^2) model equals J^T J (+ the AL rows) built from jax.jacfwd of the residuals.
     cfg = SMALL

@@ -114,6 +114,7 @@ class NMPCConfig:
     gradient_steps: tuple = (0.1, 0.01)  # shorter projected-gradient steps tried alongside
     near_rho: float = 10.0  # penalty curvature counted for inactive but near d_C terms
     damping: float = 1e-4  # Levenberg term on the Gauss-Newton diagonal (relative)
+    keep_starts: int = 0  # > 0: only this many starts (the best) continue after the homotopy rounds
     linear_solve: str = "cholesky"  # Newton system: "cholesky" or "lu" (jnp.linalg.solve)
 
     def __post_init__(self):
@@ -787,7 +788,7 @@ def _schedule(config: NMPCConfig):
     return np.asarray(eps), np.asarray(end)
 
 
-def _run_newton(config, k: _Consts, d: _Data, u, mu, lo, hi):
+def _run_newton(config, k: _Consts, d: _Data, u, mu, lo, hi, phase="all", carry=None):
     """AL rounds of projected Gauss-Newton iterations from one start (flat ``lax.scan`` loops).
 
     One iteration (:func:`_newton_step`), with the Gauss-Newton model (g, H) of the AL function at u
@@ -814,8 +815,10 @@ def _run_newton(config, k: _Consts, d: _Data, u, mu, lo, hi):
 
     Returns (u, mu, stat, u_feasible): the controls, the updated multipliers, the stationarity measure
     of the last iteration (see :func:`_newton_step`) and that feasible iterate (the start if none).
+    ``phase="open"`` runs the homotopy rounds only and returns the loop state, which
+    ``phase="main", carry=...`` continues (for pruning starts in between, see ``keep_starts``).
     """
-    dtype = u.dtype
+    dtype = d.x0.dtype
     eps_s, end_s = _schedule(config)
     n_open = sum(config.homotopy_iterations or config.inner_iterations for _ in range(config.homotopy_rounds))
     kappa = config.kappa_max_rad_mm
@@ -839,15 +842,18 @@ def _run_newton(config, k: _Consts, d: _Data, u, mu, lo, hi):
         rho_up = jnp.where(g > 1e-4, jnp.minimum(rho * config.rho_growth, config.rho_max), rho)
         return (u, jnp.where(end, mu_up, mu), jnp.where(end, rho_up, rho), stat, u_keep, j_keep), None
 
-    rho = jnp.full(mu.shape, config.rho_init, dtype)
-    _, g0, j0 = _al_many(config, k, d, u[None], mu, rho)
-    u_keep, j_keep = keep(u, g0[0], j0[0], u, jnp.asarray(jnp.inf, dtype), jnp.asarray(config.eps_mm_s, dtype))
-    carry = (u, mu, rho, jnp.zeros((), dtype), u_keep, j_keep)
     xs = (jnp.asarray(eps_s, dtype), jnp.asarray(end_s))
-    if n_open:
-        carry, _ = jax.lax.scan(functools.partial(body, opened=True), carry, jax.tree.map(lambda a: a[:n_open], xs),
-                                unroll=config.scan_unroll)
-        carry = (project_fused(carry[0], lo, hi, kappa, config.eps_mm_s, d.r),) + carry[1:]
+    if phase in ("all", "open"):
+        rho = jnp.full(mu.shape, config.rho_init, dtype)
+        _, g0, j0 = _al_many(config, k, d, u[None], mu, rho)
+        u_keep, j_keep = keep(u, g0[0], j0[0], u, jnp.asarray(jnp.inf, dtype), jnp.asarray(config.eps_mm_s, dtype))
+        carry = (u, mu, rho, jnp.zeros((), dtype), u_keep, j_keep)
+        if n_open:
+            carry, _ = jax.lax.scan(functools.partial(body, opened=True), carry,
+                                    jax.tree.map(lambda a: a[:n_open], xs), unroll=config.scan_unroll)
+            carry = (project_fused(carry[0], lo, hi, kappa, config.eps_mm_s, d.r),) + carry[1:]
+        if phase == "open":
+            return carry
     carry, _ = jax.lax.scan(functools.partial(body, opened=False), carry, jax.tree.map(lambda a: a[n_open:], xs),
                             unroll=config.scan_unroll)
     return carry[0], carry[1], carry[3], carry[4]
@@ -912,8 +918,24 @@ def solve(
     if config.method == "fista":
         return _solve_fista(config, mats, d, u0, mu0, lo, hi)
     k = _consts(h, config.dt_s, config.smoothing)
+    n_keep = int(config.keep_starts)
+    start_ids = jnp.arange(len(starts))
     if len(starts) == 1:  # no vmap over a single start
         out = [a[None] for a in _run_newton(config, k, d, u0[0], mu0[0], lo, hi)]
+    elif 0 < n_keep < len(starts) and config.homotopy_rounds > 0:
+        # All starts through the homotopy rounds, then only the n_keep best of them (feasible and
+        # cheapest first, else least violating) through the remaining rounds.
+        opened = jax.vmap(lambda uu, mm: _run_newton(config, k, d, uu, mm, lo, hi, phase="open"))(u0, mu0)
+        _, g_o, j_o = jax.vmap(lambda uu, mm, rr: _al_many(config, k, d, uu[None], mm, rr))(opened[0], opened[1],
+                                                                                        opened[2])
+        viol = jnp.max(g_o[:, 0], axis=-1)
+        feas = viol <= _G_FEASIBLE(config)
+        key = jnp.where(jnp.any(feas), jnp.where(feas, j_o[:, 0], jnp.inf), viol)
+        sel = jnp.argsort(key)[:n_keep]
+        kept = jax.tree.map(lambda a: jnp.take(a, sel, axis=0), opened)
+        out = jax.vmap(lambda c: _run_newton(config, k, d, None, None, lo, hi, phase="main", carry=c))(kept)
+        start_ids = sel
+        starts = [None] * n_keep
     else:
         out = jax.vmap(lambda uu, mm: _run_newton(config, k, d, uu, mm, lo, hi))(u0, mu0)
     # Each start's final point and the feasible iterate it kept, and braking (u = 0, admissible: a
@@ -947,7 +969,7 @@ def solve(
         d_violation_mm=pick(viol_all),
         box_violation=jnp.max(box_violation(u, lo, hi)),
         curvature_violation_rad_s=jnp.max(curvature_violation(u, kappa, eps)),
-        start=jnp.where(best == 2 * n_s, n_s, best % n_s),
+        start=jnp.where(best == 2 * n_s, 1 + len(config.starts), jnp.take(start_ids, best % n_s)),
     )
 
 
