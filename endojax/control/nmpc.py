@@ -211,7 +211,8 @@ CONFIG_NAMES = ("accurate", "fast")
 def compiler_options(backend: str | None = None) -> dict:
     """XLA options for ``jax.jit(..., compiler_options=...)`` of a solve: on CPU, no XNNPACK ("ynn")
     fusions (its kernels for these tiny products cost more per call than XLA's own: about 15-20% of a
-    fast solve measured on the 2-core Xeon); nothing elsewhere. Optional: results are the same."""
+    fast solve measured on the 2-core Xeon); nothing elsewhere. Optional: the same computation (up to
+    float rounding)."""
     backend = backend or jax.default_backend()
     return {"xla_cpu_experimental_ynn_fusion_type": ""} if backend == "cpu" else {}
 
