@@ -23,9 +23,10 @@ CPU (with casadi; also writes the per-instance reference costs nmpc_ipopt_refere
     python experiments/bench_nmpc.py --out benchmarks/
 
 GPU machine (no casadi: cold gaps against the CPU's reference file, warm sequences without an
-IPOPT reference; two configurations x batches 1 and 4096, a few minutes with compiles):
+IPOPT reference; the two configurations and the fast one with its scan unrolled, batch 4096, one
+compile per configuration; add 1 to --batches for the single-solve latency, one more compile each):
 
-    PYTHONUNBUFFERED=1 python experiments/bench_nmpc.py --no-ipopt --reference benchmarks/nmpc_ipopt_reference.json --batches 1,4096 --out $OUT/bench
+    PYTHONUNBUFFERED=1 python experiments/bench_nmpc.py --no-ipopt --reference benchmarks/nmpc_ipopt_reference.json --batches 4096 --configs accurate,fast,fast:scan_unroll=10 --out $OUT/bench
 
 Writes ``nmpc_<device>.json`` and ``.md`` into --out.
 """
