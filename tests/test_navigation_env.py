@@ -1,6 +1,7 @@
 """NavigationEnv: reward and termination, failure isolation, Brax compatibility, stability.
 
-Short wires (10 segments) keep the MJX compile on CPU to about a minute per environment.
+Short wires (10 segments in the arch, 5 in the straight tube, where the reward and termination logic does
+not depend on the wire) keep the MJX compiles on CPU short.
 """
 
 import jax
@@ -13,6 +14,8 @@ from endojax.anatomy.vessel import Branch, Target, VesselTree
 from endojax.env.navigation import NavigationEnv, make_env
 
 WIRE = dict(n_body=6, n_tip=4, length_mm=250.0)
+# The tube env is the one tests/test_image_obs.py wraps (same tree, wire and limits), so its reset compiles once.
+TUBE_WIRE = dict(n_body=3, n_tip=2, length_mm=150.0)
 
 
 def tube_tree():
@@ -24,8 +27,12 @@ def tube_tree():
 
 @pytest.fixture(scope="module")
 def tube_env():
-    env = make_env(tube_tree(), targets=("goal",), max_steps=60, j_tip=False, initial_insertion_mm=5.0, **WIRE)
+    env = make_env(tube_tree(), targets=("goal",), max_steps=30, j_tip=False, initial_insertion_mm=5.0, **TUBE_WIRE)
     return env, jax.jit(env.reset), jax.jit(env.step)
+
+
+# One batch size for every test of the arch env: its vmapped reset and step compile once.
+ARCH_BATCH = 16
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +58,8 @@ def test_reaching_target_rewards_once_and_ends(tube_env):
     assert float(state.metrics["success"]) == 1.0 and float(state.metrics["failure"]) == 0.0
     n = len(rewards)
     # ~30 mm to the 5 mm reach sphere: at most 35 mm/s / 7.5 Hz = 4.67 mm a frame, so >= 6 frames;
-    # the 0.2 N drive limit makes it slower (14 frames measured), and it must not stall.
+    # the 0.2 N drive limit may make it slower (7 frames measured, with this wire and the 10-segment one alike),
+    # and it must not stall.
     assert 6 <= n <= 25
     final = float(state.info["remaining_mm"])
     path_total = sum(rewards) - cfg.w_target - n * cfg.w_step
@@ -75,22 +83,26 @@ def test_truncation_at_step_limit(tube_env):
 
 def test_injected_nan_ends_only_that_episode(arch_env):
     env, reset, step = arch_env
-    state = reset(jax.random.split(jax.random.PRNGKey(2), 2))
-    action = jnp.array([[1.0, 0.2], [1.0, 0.2]])
+    state = reset(jax.random.split(jax.random.PRNGKey(2), ARCH_BATCH))
+    action = jnp.broadcast_to(jnp.array([1.0, 0.2]), (ARCH_BATCH, 2))
     clean = step(state, action)
     ps = state.pipeline_state
     bad = state.replace(pipeline_state=ps.replace(qvel=ps.qvel.at[1].set(jnp.nan)))
     out = step(bad, action)
-    assert out.done.tolist() == [0.0, 1.0]
-    assert out.metrics["failure"].tolist() == [0.0, 1.0]
+    poisoned = np.arange(ARCH_BATCH) == 1
+    assert clean.done.tolist() == [0.0] * ARCH_BATCH
+    assert out.done.tolist() == poisoned.astype(float).tolist()
+    assert out.metrics["failure"].tolist() == poisoned.astype(float).tolist()
     assert bool(jnp.all(jnp.isfinite(out.obs))) and bool(jnp.all(jnp.isfinite(out.reward)))
-    for a, b in zip(jax.tree_util.tree_leaves(clean.obs[0]), jax.tree_util.tree_leaves(out.obs[0])):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    np.testing.assert_array_equal(np.asarray(clean.pipeline_state.qpos[0]), np.asarray(out.pipeline_state.qpos[0]))
+    # every other episode is bit-identical to the clean step
+    ok = ~poisoned
+    np.testing.assert_array_equal(np.asarray(clean.obs)[ok], np.asarray(out.obs)[ok])
+    np.testing.assert_array_equal(np.asarray(clean.reward)[ok], np.asarray(out.reward)[ok])
+    np.testing.assert_array_equal(np.asarray(clean.pipeline_state.qpos)[ok], np.asarray(out.pipeline_state.qpos)[ok])
 
 
 def test_random_actions_keep_outputs_finite_and_failures_rarer_than_measured(arch_env):
-    """32 environments x 100 control steps of forward-biased random actions, reset on done.
+    """16 environments x 100 control steps of forward-biased random actions, reset on done.
 
     A failure is a non-finite state or a capsule more than `max_penetration_mm` past the wall; the issue asks
     for none, which this wire does not meet yet. Measured on CPU (docs/physics.md, "Stability"), 64 x 100 steps
@@ -99,9 +111,16 @@ def test_random_actions_keep_outputs_finite_and_failures_rarer_than_measured(arc
     10 ms. This test guards what holds: no
     non-finite value ever leaves the env or the physics, failures end their episode, and they stay below 0.3%
     of steps. Reuses the fixture's compiled step (no second MJX compile).
+
+    Sample size: 1600 env steps (was 32 x 100; the run time is linear in the batch). All 100 steps are kept,
+    since the failures happen deep in the arch (LCCA), which the wire reaches only late in the run. The bound
+    is the same 0.3%, i.e. at most 4 failures in 1600: at the measured 0.06% about 1 is expected (2 with this
+    seed), while the earlier contact models (0.27%, 0.34%: 4.3 and 5.4 expected) would fail it about as often
+    as they failed the 3200-step version (Poisson: 43% and 63% here, 37% and 65% there), and the 10 ms one
+    (0.9%, 14 expected) always.
     """
     env, reset, step = arch_env
-    batch, steps = 32, 100
+    batch, steps = ARCH_BATCH, 100
     select = jax.jit(lambda d, f, n: jax.tree_util.tree_map(
         lambda a, b: jnp.where(d.reshape((-1,) + (1,) * (b.ndim - 1)), a, b), f, n))
     key = jax.random.PRNGKey(3)
