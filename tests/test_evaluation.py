@@ -1,7 +1,7 @@
 """endojax.evaluation: the batched jitted rollout against a step-by-step reference, lanes, padding.
 
 Uses the quick experiment preset's env, network sizes, NMPC and block, so the compiled rollout is
-the one tests/test_experiments_quick.py runs too (shared through the persistent compilation cache).
+the one tests/test_experiments_quick.py runs too (one env and evaluator for both: tests/conftest.py).
 """
 
 import jax
@@ -13,17 +13,9 @@ from endojax import evaluation as E
 from endojax.agents.networks import ActorCriticNetworks
 
 
-@pytest.fixture(scope="session", autouse=True)
-def _compile_cache(tmp_path_factory):
-    # CI runs without a persistent cache (cold start); a session-local one lets the evaluation
-    # and experiment tests share MJX compilations without reusing anything from earlier runs.
-    E.enable_compilation_cache(str(tmp_path_factory.getbasetemp() / "jax_cache"))
-
-
 @pytest.fixture(scope="module")
-def setup():
-    preset = E.experiment_preset(quick=True)
-    env = E.experiment_env(preset)
+def setup(quick_experiments):
+    preset, env = quick_experiments.preset, quick_experiments.env
     net = preset.train.network_config(env.observation_size, env.action_size)
     p = ActorCriticNetworks(net).init(jax.random.PRNGKey(3))
     d = env.observation_size
@@ -31,7 +23,7 @@ def setup():
               "obs_norm": {"mean": np.zeros(d, np.float32), "std": np.ones(d, np.float32)}}
     spec = E.PolicySpec(net, normalize=False)
     ncfg = E.nmpc_config_for_env(env, **dict(preset.nmpc_kw))
-    ev = E.make_evaluator(env, spec, ncfg, block=preset.block, record=True)
+    ev = quick_experiments.make_evaluator(env, spec, ncfg, block=preset.block, record=True)
     k_lcca = E.keys_for_target(env, "lcca", 2, 0)
     k_bct = E.keys_for_target(env, "bct", 1, 0)
     pk = np.asarray(jax.random.split(jax.random.PRNGKey(9), 3))

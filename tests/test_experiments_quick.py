@@ -2,9 +2,10 @@
 keys and finite values.
 
 One tiny SAC and one tiny DDPG policy are trained once for the module (experiments' shared run
-root) and reused by every script; the scripts' rollouts share one compiled program per policy
-network through the persistent compilation cache (a session-local one in CI). The generalisation
-row of compare_anatomies compiles two more programs and is left out here (--skip-generalisation);
+root) and reused by every script; the scripts run in this process on one quick env, and their
+rollouts share one evaluator (compiled program) per policy network, NMPC and block, with
+tests/test_evaluation.py too (tests/conftest.py). The generalisation row of compare_anatomies
+compiles two more programs and is left out here (--skip-generalisation);
 `python experiments/compare_anatomies.py --quick` runs it.
 """
 
@@ -26,13 +27,26 @@ def _load(name):
     return mod
 
 
-@pytest.fixture(scope="session", autouse=True)
-def _compile_cache(tmp_path_factory):
-    E.enable_compilation_cache(str(tmp_path_factory.getbasetemp() / "jax_cache"))
+@pytest.fixture(scope="module")
+def shared(quick_experiments):
+    """The scripts' `E.setup` gives the session's quick env and `E.make_evaluator` its evaluators."""
+    setup = E.setup
+
+    def shared_setup(args):
+        if not args.quick:
+            return setup(args)
+        if not args.no_cache:
+            E.enable_compilation_cache(".jax_cache")  # as E.setup (a no-op: the session has a cache)
+        return quick_experiments.preset, quick_experiments.env
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(E, "setup", shared_setup)
+        mp.setattr(E, "make_evaluator", quick_experiments.make_evaluator)
+        yield
 
 
 @pytest.fixture(scope="module")
-def run_root(tmp_path_factory):
+def run_root(tmp_path_factory, shared):
     root = tmp_path_factory.mktemp("exp_runs")
     prov = _load("compare_anatomies").main(["--quick", "--train-only", "--run-root", str(root)])
     assert prov["sac"]["finished"] and prov["ddpg"]["finished"]

@@ -1,0 +1,68 @@
+"""Test-session setup (the repository-wide conftest.py sets the persistent compilation cache).
+
+With ENDOJAX_JAX_CACHE="" (CI: a cold start) there is no persistent cache, and every test that
+builds the same program again (a new `jax.jit` of an equal function, e.g. the same physics chunk
+in test_contact.py and test_physics.py, or one evaluation rollout in several experiment scripts)
+would compile it again. A compilation cache local to this session removes those repeats and
+nothing else: it starts empty, so nothing is reused from earlier runs, and it is deleted at the
+end. Subprocesses get the same folder (tests/test_agents_sharding.py).
+"""
+
+import copy
+import shutil
+import tempfile
+
+import jax
+import pytest
+
+_SESSION_CACHE = None
+
+
+def pytest_configure(config):
+    global _SESSION_CACHE
+    if jax.config.jax_compilation_cache_dir is None and _SESSION_CACHE is None:
+        _SESSION_CACHE = tempfile.mkdtemp(prefix="endojax-session-jax-cache-")
+        jax.config.update("jax_compilation_cache_dir", _SESSION_CACHE)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def pytest_unconfigure(config):
+    global _SESSION_CACHE
+    if _SESSION_CACHE is not None:
+        jax.config.update("jax_compilation_cache_dir", None)
+        shutil.rmtree(_SESSION_CACHE, ignore_errors=True)
+        _SESSION_CACHE = None
+
+
+class QuickExperiments:
+    """The quick experiment preset's env, built once, and one evaluator per rollout program.
+
+    tests/test_evaluation.py and the experiment scripts run by tests/test_experiments_quick.py
+    evaluate on the same env with the same policy network, NMPC and block, i.e. one compiled
+    rollout program. Building it anew in every script means tracing and lowering the MJX + NMPC
+    program again (tens of seconds on CPU) only to find it in the compilation cache; here every
+    request for an equal evaluator gets a copy of the first one (its own timers, the shared
+    compiled program).
+    """
+
+    def __init__(self):
+        from endojax import evaluation as E
+
+        self._make_evaluator = E.make_evaluator
+        self.preset = E.experiment_preset(quick=True)
+        self.env = E.experiment_env(self.preset)
+        self._evaluators = {}
+
+    def make_evaluator(self, env, spec, nmpc_config=None, *, block=64, max_steps=None, record=False):
+        key = (id(env), spec, nmpc_config, int(block), max_steps, bool(record))
+        if key not in self._evaluators:  # (the env is kept, so its id is not reused)
+            ev = self._make_evaluator(env, spec, nmpc_config, block=block, max_steps=max_steps, record=record)
+            self._evaluators[key] = (env, ev)
+        ev = copy.copy(self._evaluators[key][1])
+        ev.compile_s, ev.run_s = 0.0, 0.0
+        return ev
+
+
+@pytest.fixture(scope="session")
+def quick_experiments():
+    return QuickExperiments()
