@@ -279,7 +279,9 @@ def test_gradients_of_u0_match_finite_differences():
     path = jnp.stack([jnp.linspace(0.0, 40.0, 11), 2.0 * jnp.sin(jnp.linspace(0.0, 2.0, 11))], -1)
     x0 = jnp.array([1.0, 0.4, 8.0, 1.0, 0.15])
     u_rl = jnp.array([18.0, 1.1])
-    w0 = nmpc.cost_weights(cfg, jnp.float64)._replace(lambda_mpc=jnp.asarray(0.3))
+    flat_w, unflat = jax.flatten_util.ravel_pytree(
+        nmpc.cost_weights(cfg, jnp.float64)._replace(lambda_mpc=jnp.asarray(0.3)))
+    w0 = unflat(flat_w)  # the leaf types of unflat(v) below, so that the jitted loss compiles once
     c = jnp.array([1.0, 7.0])
 
     def loss(u_rl, x0, w):
@@ -288,7 +290,6 @@ def test_gradients_of_u0_match_finite_differences():
 
     f = jax.jit(loss)
     grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(u_rl, x0, w0)
-    flat_w, unflat = jax.flatten_util.ravel_pytree(w0)
     cases = [("u_rl", u_rl, lambda v: f(v, x0, w0), grads[0]),
              ("x0", x0, lambda v: f(u_rl, v, w0), grads[1]),
              ("weights", flat_w, lambda v: f(u_rl, x0, unflat(v)), jax.flatten_util.ravel_pytree(grads[2])[0])]
