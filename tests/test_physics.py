@@ -181,7 +181,7 @@ def test_random_actuation_in_a_batch_is_stable_and_inside(model):
 
 
 def test_nan_in_one_environment_stays_there():
-    n_env, bad = 8, 5
+    n_env, bad = 16, 5  # the random-actuation test's batch: one compiled chunk for both
     d0 = jax.vmap(lambda a: PHYS.init(PHYS.model, rotation_rad=a))(jnp.linspace(0.0, 3.0, n_env))
     u = jnp.tile(jnp.array([20.0, 1.0]), (n_env, 1))
     clean, st_clean = _batch_chunk(PHYS.model, d0, u, BEND)
