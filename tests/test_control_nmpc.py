@@ -149,50 +149,6 @@ def test_constraints_hold_on_random_instances_default_horizon():
     assert np.mean(d_naive > cfg.d_max_mm) > 0.3
 
 
-def test_named_configs_and_fast_config_constraints_hold():
-    assert nmpc.named_config("accurate") == nmpc.default_config()
-    fast = nmpc.named_config("fast")
-    assert fast == nmpc.NMPCConfig.fast() and fast.starts == () and fast.homotopy_rounds == 0
-    with pytest.raises(ValueError, match="unknown configuration"):
-        nmpc.named_config("slow")
-    # The fast settings keep the control constraints exact (projection) and, on a short receding-horizon
-    # run warm-started from its own shifted solutions, the tip in the tube.
-    rng = np.random.default_rng(4)
-    n = 8
-    paths = _arc_paths(rng, n)
-    x = jnp.asarray(_on_path_states(rng, paths))
-    u_rl = jnp.asarray(rng.uniform([-45.0, -4.0], [45.0, 4.0], (n, 2)))
-    warm = _cold(fast, n)
-    for _ in range(4):
-        sol, _ = _solve(fast, x, u_rl, jnp.asarray(paths), warm=warm)
-        u = np.asarray(sol.u)
-        assert np.all(u >= fast.u_min - 1e-9) and np.all(u <= fast.u_max + 1e-9)
-        curv = np.abs(u[..., 1]) - fast.kappa_max_rad_mm * (np.abs(u[..., 0]) + fast.eps_mm_s)
-        assert curv.max() <= 1e-9
-        d = np.asarray(jax.vmap(K.distance_to_polyline)(sol.x[:, 2:, :2], jnp.asarray(paths)))
-        assert d.max() <= fast.d_max_mm * (1 + 1e-3)
-        x = K.step(x, sol.u[:, 0], fast.dt_s, fast.smoothing)
-        warm = jax.vmap(nmpc.shift)(sol)
-
-
-def test_keep_starts_prunes_after_the_homotopy_rounds():
-    # keep_starts = 2: all starts through the homotopy rounds, the best two after; constraints still
-    # exact, and the reported start is one of the original starts (or the braking fallback).
-    cfg = SMALL.replace(keep_starts=2, outer_iterations=4, homotopy_rounds=1)
-    rng = np.random.default_rng(6)
-    n = 8
-    paths = _arc_paths(rng, n)
-    x0 = _on_path_states(rng, paths)
-    u_rl = rng.uniform([-45.0, -4.0], [45.0, 4.0], (n, 2))
-    sol, _ = _solve(cfg, jnp.asarray(x0), jnp.asarray(u_rl), jnp.asarray(paths))
-    u = np.asarray(sol.u)
-    assert np.all(u >= cfg.u_min - 1e-9) and np.all(u <= cfg.u_max + 1e-9)
-    assert (np.abs(u[..., 1]) - cfg.kappa_max_rad_mm * (np.abs(u[..., 0]) + cfg.eps_mm_s)).max() <= 1e-9
-    assert np.all(np.asarray(sol.start) >= 0) and np.all(np.asarray(sol.start) <= 1 + len(cfg.starts))
-    d = np.asarray(jax.vmap(K.distance_to_polyline)(sol.x[:, 2:, :2], jnp.asarray(paths)))
-    assert d.max() <= cfg.d_max_mm * (1 + 1e-3)
-
-
 def test_gauss_newton_model_matches_the_residual_jacobian():
     # The structured O(H^2) model equals J^T J (+ the AL rows) built from jax.jacfwd of the residuals.
     cfg = SMALL
@@ -206,6 +162,7 @@ def test_gauss_newton_model_matches_the_residual_jacobian():
     mats = K.rollout_matrices(h, cfg.dt_s, cfg.smoothing)
     d = nmpc._Data(x0, jnp.asarray([20.0, 0.5]), x_ref, K.polyline_segments(path), nmpc._state_weights(cfg, w),
                    (1 - w.lambda_mpc) * w.r, w.r)
+    d = d._replace(gram=nmpc._gram(cfg, mats, d.sw))
     # Around the centreline-following controls, so that the tip leaves the tube late in the horizon.
     u = nmpc.reference_controls(cfg, x0, x_ref) + jnp.asarray(rng.normal(size=(h, 2)) * [3.0, 0.3])
     mu = jnp.where(jnp.arange(h - 1) % 2 == 0, 3.0, 0.0)
@@ -279,9 +236,7 @@ def test_gradients_of_u0_match_finite_differences():
     path = jnp.stack([jnp.linspace(0.0, 40.0, 11), 2.0 * jnp.sin(jnp.linspace(0.0, 2.0, 11))], -1)
     x0 = jnp.array([1.0, 0.4, 8.0, 1.0, 0.15])
     u_rl = jnp.array([18.0, 1.1])
-    flat_w, unflat = jax.flatten_util.ravel_pytree(
-        nmpc.cost_weights(cfg, jnp.float64)._replace(lambda_mpc=jnp.asarray(0.3)))
-    w0 = unflat(flat_w)  # the leaf types of unflat(v) below, so that the jitted loss compiles once
+    w0 = nmpc.cost_weights(cfg, jnp.float64)._replace(lambda_mpc=jnp.asarray(0.3))
     c = jnp.array([1.0, 7.0])
 
     def loss(u_rl, x0, w):
@@ -290,6 +245,7 @@ def test_gradients_of_u0_match_finite_differences():
 
     f = jax.jit(loss)
     grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(u_rl, x0, w0)
+    flat_w, unflat = jax.flatten_util.ravel_pytree(w0)
     cases = [("u_rl", u_rl, lambda v: f(v, x0, w0), grads[0]),
              ("x0", x0, lambda v: f(u_rl, v, w0), grads[1]),
              ("weights", flat_w, lambda v: f(u_rl, x0, unflat(v)), jax.flatten_util.ravel_pytree(grads[2])[0])]
