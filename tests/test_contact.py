@@ -164,8 +164,9 @@ def test_full_speed_into_a_closed_straight_tube_stays_inside_and_balances_the_dr
     # quasi-static force balance: the jammed drive pushes at its limit, and the wall's normal forces must carry
     # it: sum(f_n) >= |F_drive| / sqrt(1 + mu^2) since each contact's friction is at most mu f_n
     d2, st = _chunk(m, d, FULL_SPEED, STRAIGHT)
-    drive = abs(float(d2.actuator_force[0]))
-    # (the velocity servo's force is kv (v_cmd - v): 2% below the limit means the jammed wire still creeps at
+    drive = abs(float(d2.qfrc_actuator[0]))  # the drive's servos together, limited at the joint
+    # (the velocity servo's force is kv (v_cmd - v), plus the hold drive's kp (reference - q) once it lags: 2% below
+    # the limit means the jammed wire still creeps at
     # < 2% of full speed while its buckled shape settles against the 2 x 4 + 6 contact slots)
     assert drive == pytest.approx(CFG.insert_force_max_un, rel=0.02)
     assert float(st.wall_force_sum_un) >= 0.95 * drive / math.sqrt(1 + CFG.friction ** 2)
@@ -198,7 +199,8 @@ def test_friction_slows_sliding_against_the_drive(direction):
         m = physics.set_friction(PHYS.model, mu)
         m = m.replace(actuator_forcerange=m.actuator_forcerange.at[0].set(jnp.array([-1e6, 1e6])))  # 1 N drive
         d = PHYS.init(m, inserted_mm=0.0)
-        d = d.replace(qpos=d.qpos.at[0].set(10.0 if direction > 0 else 25.0))  # J-tip well inside the tube
+        s0 = 10.0 if direction > 0 else 25.0  # J-tip well inside the tube (act: where the hold drive holds it)
+        d = d.replace(qpos=d.qpos.at[0].set(s0), act=d.act.at[0].set(s0))
         d, _, _, _ = push(m, d, jnp.zeros(2), STRAIGHT, 100)  # settle against the walls
         start = float(_readout(m, d, STRAIGHT).inserted_mm)
         d, worst, ok, fsum = push(m, d, direction * FULL_SPEED, STRAIGHT, 100)

@@ -44,11 +44,12 @@ def test_mjcf_compiles_and_puts_on_device(joint):
     # contact slots: none for segment 0 (on the drive axis), body_contact_slots per other body segment,
     # tip_contact_slots per tip segment
     assert m.npair == (c.n_body - 1) * c.body_contact_slots + c.n_tip * c.tip_contact_slots
-    assert m.nu == 2 and m.ntendon == 1
+    assert m.nu == 4 and m.na == 2 and m.ntendon == 1  # hold drive: velocity + position servo per joint
     assert m.opt.jacobian == mujoco.mjtJacobian.mjJAC_DENSE
     assert np.all(m.geom_contype == 0) and np.all(m.geom_conaffinity == 0)  # only the explicit pairs collide
     np.testing.assert_allclose(m.pair_friction[:, 0], c.friction)
-    np.testing.assert_allclose(m.actuator_ctrlrange, [[-35.0, 35.0], [-3.14, 3.14]])
+    np.testing.assert_allclose(m.actuator_ctrlrange, [[-35.0, 35.0], [-3.14, 3.14]] * 2)
+    np.testing.assert_allclose(m.jnt_actfrcrange[:2], [[-2e6, 2e6], [-1e6, 1e6]])  # the drives' limits
     np.testing.assert_allclose(m.jnt_range[0], [0.0, c.length_mm])  # insertion travel
     mx = mjx.put_model(m)
     assert mx.nv == m.nv
@@ -117,7 +118,7 @@ def test_cantilever_deflection_matches_beam_theory():
     c = gw.GuidewireConfig(**SHORT, j_tip=False, gravity_mm_s2=(0.0, 0.0, 0.0))
     m = compile_model(c)
     d = mujoco.MjData(m)
-    d.qpos[0] = 30.0  # mid-travel: the insertion limit is inactive
+    d.qpos[0] = d.act[0] = 30.0  # mid-travel: the insertion limit is inactive (act: the drive holds it)
     l = gw.segment_lengths(c)
     ei_b = c.youngs_modulus_pa * math.pi * 0.89 ** 4 / 64
     ei_t = c.youngs_modulus_pa * math.pi * 0.7 ** 4 / 64
@@ -145,7 +146,7 @@ def test_j_tip_relaxes_to_its_rest_curvature_within_one_control_step():
     c = gw.GuidewireConfig(**SHORT)
     m = compile_model(c)
     d = mujoco.MjData(m)
-    d.qpos[0] = c.length_mm
+    d.qpos[0] = d.act[0] = c.length_mm  # act: the hold drive's reference
     mujoco.mj_forward(m, d)
     tip_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, gw.TIP_SITE)
     rest_tip = d.site_xpos[tip_site].copy()

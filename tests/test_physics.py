@@ -90,8 +90,10 @@ def test_mjx_step_matches_mujoco_in_free_space():
 
     mj = PHYS.mj_model
     ref = mujoco.MjData(mj)
-    ref.qpos[:] = np.asarray(PHYS.init(m, inserted_mm=30.0).qpos)
-    ref.ctrl[:] = np.asarray(ctrl)
+    start = PHYS.init(m, inserted_mm=30.0)
+    ref.qpos[:] = np.asarray(start.qpos)
+    ref.act[:] = np.asarray(start.act)  # the hold drive's reference positions
+    ref.ctrl[:] = np.tile(np.asarray(ctrl), mj.nu // 2)  # the hold drive's position servos get the same command
     for _ in range(CHUNK):
         mujoco.mj_step(mj, ref)
     assert ref.ncon == 0
@@ -109,7 +111,7 @@ def test_init_and_readout():
     rest = _readout(m, PHYS.init(m, inserted_mm=CFG.length_mm), FREE)  # fully inserted: the J at rest
     mj = PHYS.mj_model
     ref = mujoco.MjData(mj)
-    ref.qpos[0] = CFG.length_mm
+    ref.qpos[0] = ref.act[0] = CFG.length_mm
     mujoco.mj_forward(mj, ref)
     np.testing.assert_allclose(rest.tip_mm, ref.site_xpos[mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_SITE, "tip")],
                                atol=1e-4)

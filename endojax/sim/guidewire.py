@@ -49,6 +49,7 @@ TENDON_SENSOR = "wire_length"
 PROXY_GEOM = "wall_proxy"
 MIN_FRICTION = 0.05  # lowest sliding friction for condim 3 (see GuidewireConfig.condim)
 TIP_SITE = "tip"
+HOLD_SUFFIX = "_hold"  # the "hold" drive's position servos: v_insert_hold, omega_hold
 
 
 def body_name(i: int) -> str:
@@ -103,9 +104,24 @@ class GuidewireConfig:
       relax_time_s: joint damping b_j = k_j * relax_time_s [uN mm s/rad]: every bending joint relaxes towards
         equilibrium with this time constant [s], whatever its stiffness (quasi-static: << one control step).
       insert_armature_g: armature of the insertion slide [g]; rotate_armature_g_mm2: of the rotation hinge [g mm^2].
-      The drives are velocity servos whose gains follow from the limits, kv = force_max / v_max (insertion,
-        uN per mm/s) and torque_max / omega_max (rotation): a freely moving wire tracks any command within the
-        limits without the servo force saturating, and a blocked wire is pushed with at most the force limit.
+      drive: how the robot's two drives act on the wire's proximal end.
+        "hold" (default): like a robot's roller drive, each holds the position its commanded velocity has
+        integrated to: a velocity servo kv (v_cmd - qdot), kv = force_max / v_max, plus a position servo
+        kp (reference - q), kp = kv / drive_time_constant_s, on the integrated command (a MuJoCo integrator
+        actuator whose activation is the reference), their sum limited to the force / torque limit at the
+        joint. A freely moving wire tracks the command without lag; beyond the limit the wire slips in the
+        drive (the reference is kept within ``drive_slip_factor * force_max / kp`` of the wire, so it does not
+        wind up). A wire held at zero command stays where it is, and its rotation at the commanded angle while
+        the J-tip presses on a wall.
+        "velocity": the velocity servo alone. At zero command it is only a damper: a loaded wire drifts at
+        F / kv, and the J-tip's wall torque turned the wire's proximal end by radians within seconds, whatever
+        rotation had been commanded (docs/physics.md), so the commanded rotation is lost.
+        In both, a freely moving wire tracks any command within the limits without saturating, and a blocked
+        wire is pushed with at most the force limit.
+      drive_time_constant_s: kv / kp of the "hold" drive [s]; stable (implicit kv, explicit kp) for
+        timestep_s < 2 * drive_time_constant_s.
+      drive_slip_factor: the "hold" drive's reference stays within this many saturation errors (force_max / kp)
+        of the wire (> 1).
       insert_force_max_un: force limit of the insertion drive [uN] (2e6 uN = 2 N);
       rotate_torque_max_un_mm: torque limit of the rotation drive [uN mm] (1e6 uN mm = 1 mN m).
       solver_iterations / ls_iterations: MuJoCo constraint solver (Newton) iterations and line-search iterations.
@@ -156,6 +172,9 @@ class GuidewireConfig:
     rotate_armature_g_mm2: float = 100.0
     insert_force_max_un: float = 2e6
     rotate_torque_max_un_mm: float = 1e6
+    drive: str = "hold"
+    drive_time_constant_s: float = 0.05
+    drive_slip_factor: float = 1.5
     solver_iterations: int = 8
     ls_iterations: int = 8
     v_insert_max_mm_s: float = 35.0
@@ -199,6 +218,13 @@ class GuidewireConfig:
                   "tip_stiffness_scale"):
             if not getattr(self, f) > 0:
                 bad(f, getattr(self, f), "must be > 0")
+        if self.drive not in ("hold", "velocity"):
+            bad("drive", self.drive, 'use "hold" (position-holding roller drive) or "velocity" (velocity servo)')
+        if self.drive == "hold" and not self.timestep_s < 2.0 * self.drive_time_constant_s:
+            bad("drive_time_constant_s", self.drive_time_constant_s, "the hold drive needs timestep_s < 2 * "
+                "drive_time_constant_s to be stable")
+        if self.drive == "hold" and not self.drive_slip_factor > 1.0:
+            bad("drive_slip_factor", self.drive_slip_factor, "must be > 1 (see the docstring)")
         if self.joint not in ("ball", "hinge"):
             bad("joint", self.joint, 'use "ball" or "hinge" (a pair of hinges about local y and z)')
         if self.integrator not in ("implicitfast", "euler"):
@@ -388,10 +414,15 @@ def build_mjcf(config: GuidewireConfig, insertion_point: Sequence[float] = (0.0,
     for i in range(n):
         if i == 0:
             w(f'{indent}<body name="{body_name(0)}" pos="{_f(pos0)}" quat="{_f(quat0)}">')
+            # "hold" drive: velocity and position servo act on the same joint, limited together at the joint
+            lim_i = (f' actuatorfrclimited="true" actuatorfrcrange="{-c.insert_force_max_un:.9g} '
+                     f'{c.insert_force_max_un:.9g}"' if c.drive == "hold" else "")
+            lim_r = (f' actuatorfrclimited="true" actuatorfrcrange="{-c.rotate_torque_max_un_mm:.9g} '
+                     f'{c.rotate_torque_max_un_mm:.9g}"' if c.drive == "hold" else "")
             w(f'{indent}  <joint name="{INSERT_JOINT}" type="slide" axis="1 0 0" range="0 {c.length_mm:.9g}" '
-              f'armature="{c.insert_armature_g:.9g}" solreflimit="{2 * c.timestep_s:.9g} 1"/>')
+              f'armature="{c.insert_armature_g:.9g}" solreflimit="{2 * c.timestep_s:.9g} 1"{lim_i}/>')
             w(f'{indent}  <joint name="{ROTATE_JOINT}" type="hinge" axis="1 0 0" '
-              f'armature="{c.rotate_armature_g_mm2:.9g}"/>')
+              f'armature="{c.rotate_armature_g_mm2:.9g}"{lim_r}/>')
         else:
             t = theta[i - 1]
             q = (math.cos(t / 2), 0.0, 0.0, math.sin(t / 2))  # rest bend about local z
@@ -429,12 +460,19 @@ def build_mjcf(config: GuidewireConfig, insertion_point: Sequence[float] = (0.0,
     w('    </spatial>')
     w('  </tendon>')
     w('  <actuator>')
-    w(f'    <velocity name="{INSERT_ACTUATOR}" joint="{INSERT_JOINT}" kv="{c.insert_force_max_un / c.v_insert_max_mm_s:.9g}" '
-      f'ctrlrange="{-c.v_insert_max_mm_s:.9g} {c.v_insert_max_mm_s:.9g}" '
-      f'forcerange="{-c.insert_force_max_un:.9g} {c.insert_force_max_un:.9g}"/>')
-    w(f'    <velocity name="{ROTATE_ACTUATOR}" joint="{ROTATE_JOINT}" kv="{c.rotate_torque_max_un_mm / c.omega_max_rad_s:.9g}" '
-      f'ctrlrange="{-c.omega_max_rad_s:.9g} {c.omega_max_rad_s:.9g}" '
-      f'forcerange="{-c.rotate_torque_max_un_mm:.9g} {c.rotate_torque_max_un_mm:.9g}"/>')
+    drives = ((INSERT_ACTUATOR, INSERT_JOINT, c.insert_force_max_un, c.v_insert_max_mm_s, f"0 {c.length_mm:.9g}"),
+              (ROTATE_ACTUATOR, ROTATE_JOINT, c.rotate_torque_max_un_mm, c.omega_max_rad_s, None))
+    for name, joint, fmax, vmax, _ in drives:  # velocity servos kv (v_cmd - qdot): ctrl 0 and 1
+        limits = "" if c.drive == "hold" else f' forcerange="{-fmax:.9g} {fmax:.9g}"'  # "hold": the joint's limit
+        w(f'    <velocity name="{name}" joint="{joint}" kv="{fmax / vmax:.9g}" ctrlrange="{-vmax:.9g} {vmax:.9g}"'
+          f'{limits}/>')
+    if c.drive == "hold":  # position servos on the integrated command: ctrl 2 and 3 (= ctrl 0 and 1), act 0 and 1
+        for name, joint, fmax, vmax, actrange in drives:
+            kp = fmax / vmax / c.drive_time_constant_s
+            act = f'actlimited="true" actrange="{actrange}"' if actrange else 'actlimited="false"'
+            w(f'    <general name="{name}{HOLD_SUFFIX}" joint="{joint}" dyntype="integrator" gaintype="fixed" '
+              f'gainprm="{kp:.9g}" biastype="affine" biasprm="0 {-kp:.9g} 0" {act} '
+              f'ctrlrange="{-vmax:.9g} {vmax:.9g}"/>')
     w('  </actuator>')
     w('  <sensor>')
     w(f'    <tendonpos name="{TENDON_SENSOR}" tendon="{TENDON}"/>')

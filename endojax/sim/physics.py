@@ -313,6 +313,19 @@ def make_physics(config: gw.GuidewireConfig = gw.GuidewireConfig(), sdf_fn: Opti
                           for i in range(n)] + [tip_site])
     length = float(config.length_mm)
     vmax, wmax = float(config.v_insert_max_mm_s), float(config.omega_max_rad_s)
+    hold = config.drive == "hold"
+    if hold:  # activation address of each drive's reference, and how far it may lead the wire (the slip bound)
+        def aid(name):
+            return mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
+
+        act_adr = np.array([mj_model.actuator_actadr[aid(gw.INSERT_ACTUATOR + gw.HOLD_SUFFIX)],
+                            mj_model.actuator_actadr[aid(gw.ROTATE_ACTUATOR + gw.HOLD_SUFFIX)]])
+        act_q = np.array([insert_q, rotate_q])
+        slip = config.drive_slip_factor * config.drive_time_constant_s * np.array([vmax, wmax])
+        ctrl_order = np.array([aid(n) for n in (gw.INSERT_ACTUATOR, gw.ROTATE_ACTUATOR, gw.INSERT_ACTUATOR + gw.HOLD_SUFFIX,
+                                                gw.ROTATE_ACTUATOR + gw.HOLD_SUFFIX)])
+        if not np.array_equal(ctrl_order, np.arange(4)):
+            raise RuntimeError(f"make_physics: unexpected actuator order {ctrl_order.tolist()}")
 
     # Bending joints: qpos address, arc position from the tip and the "straight" qpos (undoing the J rest bend).
     # "Straight" keeps 1% of the J bend: a wire exactly on the introducer's axis sits where the lumen SDF has no
@@ -393,7 +406,10 @@ def make_physics(config: gw.GuidewireConfig = gw.GuidewireConfig(), sdf_fn: Opti
             rest = qpos[mask_idx]
             qpos = qpos.at[mask_idx].set(jnp.where(mask_arc < s, rest, jnp.asarray(straight_q[mask_idx], qpos.dtype)))
         qpos = qpos.at[insert_q].set(s).at[rotate_q].set(jnp.asarray(rotation_rad, qpos.dtype))
-        return d.replace(qpos=qpos)
+        d = d.replace(qpos=qpos)
+        if hold:  # the drives hold the initial pose
+            d = d.replace(act=d.act.at[act_adr].set(qpos[act_q].astype(d.act.dtype)))
+        return d
 
     def clip_ctrl(d: mjx.Data, ctrl: jax.Array) -> jax.Array:
         ctrl = jnp.asarray(ctrl, dtype=d.qpos.dtype)
@@ -401,7 +417,8 @@ def make_physics(config: gw.GuidewireConfig = gw.GuidewireConfig(), sdf_fn: Opti
         q = d.qpos[insert_q]
         # the robot stops at the ends of the travel instead of pushing into the joint limit
         v = jnp.where(((q <= 0.0) & (v < 0.0)) | ((q >= length) & (v > 0.0)), 0.0, v)
-        return jnp.stack([v, jnp.clip(ctrl[1], -wmax, wmax)])
+        u = jnp.stack([v, jnp.clip(ctrl[1], -wmax, wmax)])
+        return jnp.concatenate([u, u]) if hold else u  # "hold": the position servos integrate the same command
 
     def step(m: mjx.Model, d: mjx.Data, ctrl: jax.Array, sdf_fn: Optional[SdfFn] = None):
         sdf = get_sdf(sdf_fn)
@@ -436,6 +453,9 @@ def make_physics(config: gw.GuidewireConfig = gw.GuidewireConfig(), sdf_fn: Opti
         # Constraint solve against the implicit integrator's mass matrix (see _implicit_solve), then advance.
         d = _implicit_solve(m, d, config.integrator)
         d = mjx.euler(_no_eulerdamp(m), d)
+        if hold:  # beyond its force limit the wire slips in the drive: the reference stays near the wire
+            q = d.qpos[act_q]
+            d = d.replace(act=d.act.at[act_adr].set(jnp.clip(d.act[act_adr], q - slip, q + slip)))
 
         if config.wall_contact:
             f = d._impl.efc_force[force_rows].sum(axis=1)
