@@ -229,3 +229,26 @@ def test_bank_stacking_and_vmap_indexing():
 def test_bad_input_is_refused_with_a_message(branches, targets, message):
     with pytest.raises(VesselError, match=message.replace("(", r"\(").replace(")", r"\)")):
         VesselTree.from_branches(branches, targets)
+
+
+
+def test_filleted_sdf_rounds_the_ostium_lip_and_is_exact_elsewhere():
+    """`sdf_filleted`: the exact union away from junctions, a lumen that only grows, the side branch's lip rounded."""
+    from endojax.anatomy.vessel import sdf_filleted
+
+    tree = y_tree()  # trunk radius 8 along y, side branch radius 3 along +x at y = 52
+    n_branches = int(np.max(np.asarray(tree.seg_branch))) + 1
+    k = 6.0
+    rng = np.random.default_rng(0)
+    p = rng.uniform([-12.0, -5.0, -12.0], [70.0, 105.0, 12.0], (4000, 3))
+    exact = np.asarray(sdf(tree, jnp.asarray(p, jnp.float32)))
+    blended = np.asarray(sdf_filleted(tree, jnp.asarray(p, jnp.float32), k, n_branches))
+    assert np.all(blended <= exact + 1e-5)  # the lumen only grows...
+    assert np.all(exact - blended <= 0.25 * k + 1e-4)  # ...by at most k / 4 (one junction)
+    # inside or near a wall, away from the junction (far outside both lumens the values may drop: no contact there)
+    far = ((np.abs(p[:, 1] - 52.0) > 3.0 + 8.0 + k) | (p[:, 0] > 8.0 + 2 * k)) & (exact < 2.0)
+    np.testing.assert_allclose(blended[far], exact[far], atol=1e-5)
+    # the lip: 0.5 mm outside both walls at the corner where the side branch leaves the trunk
+    lip = jnp.asarray([8.5, 55.5, 0.0], jnp.float32)
+    assert float(sdf(tree, lip)) == pytest.approx(0.5, abs=1e-4)
+    assert float(sdf_filleted(tree, lip, k, n_branches)) < 0.0

@@ -402,6 +402,40 @@ def sdf_segments(tree: VesselTree, p: jax.Array) -> jax.Array:
     return d.reshape(p.shape[:-1])
 
 
+def smooth_min(a: jax.Array, b: jax.Array, k: float) -> jax.Array:
+    """Quadratic smooth minimum: min(a, b) - k/4 h^2, h = max(k - |a - b|, 0) / k; exactly min where |a - b| >= k."""
+    h = jnp.maximum(k - jnp.abs(a - b), 0.0) / k
+    return jnp.minimum(a, b) - 0.25 * k * h * h
+
+
+def sdf_filleted(tree: VesselTree, p: jax.Array, fillet_mm: float, n_branches: int) -> jax.Array:
+    """The round-cone union with the edges where branches meet rounded off (mm, negative inside), p (..., 3).
+
+    The plain union (`sdf_segments`) is exact, but where a branch leaves its parent the wall has a knife edge
+    (the ostium's lip, and the crotch where two branches part): the union of two tubes keeps both walls up to
+    their intersection curve. Real ostia are rounded. Here each branch's own union is taken first (exact along
+    the branch), then branches 1, 2, ... (branch 0, the introducer, is joined with a plain min) are combined in
+    index order by `smooth_min` with radius ``fillet_mm``: wherever the branches' values differ by more than
+    fillet_mm (inside and near the walls away from the junctions) it is the exact union; at an edge the lumen
+    grows by at most fillet_mm / 4 per junction, rounding the lip over about fillet_mm. Far outside every lumen
+    the values may drop too (no contact looks there). It is not an exact distance inside the blend (the
+    gradient's norm drops below 1 there).
+    ``n_branches`` (static): 1 + the largest ``seg_branch``; padded segments (branch -1) never count.
+    """
+    flat = p.reshape(-1, 3)
+    member = tree.seg_branch[None, :] == jnp.arange(n_branches)[:, None]  # (B, S)
+
+    def one(q):
+        d = _round_cone_sdf(q, tree.seg_a_mm, tree.seg_b_mm, tree.seg_ra_mm, tree.seg_rb_mm)[0]
+        per_branch = jnp.min(jnp.where(member, d[None, :], PAD_FAR_MM), axis=1)  # (B,)
+        out = per_branch[1] if n_branches > 1 else per_branch[0]
+        for i in range(2, n_branches):
+            out = smooth_min(out, per_branch[i], fillet_mm)
+        return jnp.minimum(out, per_branch[0])
+
+    return jax.vmap(one)(flat).reshape(p.shape[:-1])
+
+
 def sdf_grid(grid: SdfGrid, p: jax.Array) -> jax.Array:
     """Trilinear sample of a signed-distance grid at p (..., 3); outside the box the value at
     the nearest box point plus the distance to the box, so it stays positive and grows."""
