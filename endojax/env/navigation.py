@@ -31,6 +31,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from brax.envs.base import Env, State
 
 from endojax.anatomy import projection, vessel
@@ -67,6 +68,10 @@ class NavigationConfig:
         sdf_grid_spacing_mm [mm] at construction (`vessel.with_sdf_grid`, ~2 s on CPU; p95 error 0.05 mm
         near the wall), ~50x cheaper per query on CPU, but not yet validated by the stability runs
         (docs/physics.md, "Stability").
+      ostium_fillet_mm: radius [mm] over which the lumen the wire sees rounds the edges where branches meet
+        (`vessel.sdf_filleted`; 0: the plain union, whose ostium lips are knife edges). Applies to the analytic
+        ("tree") SDF of trees without a grid. Measured (docs/training.md): with the knife edges a J-tip pushed at
+        the left carotid's ostium hooked the lip, and wall forces and penetrations were several times larger.
       lao_rad, cran_rad: C-arm orientation [rad] (see `anatomy.projection`).
       Domain randomisation (off at the defaults):
       stiffness_scale_range: per-environment bending stiffness scale, uniform in [lo, hi].
@@ -90,6 +95,7 @@ class NavigationConfig:
     max_penetration_mm: float = 1.0
     sdf: str = "tree"
     sdf_grid_spacing_mm: float = 1.0
+    ostium_fillet_mm: float = 6.0
     lao_rad: float = 0.0
     cran_rad: float = 0.0
     stiffness_scale_range: tuple[float, float] = (1.0, 1.0)
@@ -108,14 +114,44 @@ def default_config() -> NavigationConfig:
     return NavigationConfig()
 
 
-def default_wire(**overrides) -> GuidewireConfig:
-    """The environment's default wire: GuidewireConfig with the insertion drive limited to 0.2 N.
+DISTAL_BODY_MAX_MM = 9.0  # default_wire: longest distal body segment (mm) unless body_growth is given
 
-    A robot pushing with the model's 2 N default drives the wire deep into the soft wall
-    contact (22 failures in 30 random-rotation steps at 2 N against 1 at 0.2 N); 0.1-0.3 N is
-    the order of force at which a 0.035-inch wire buckles in a vessel anyway.
+
+def body_growth_for(n_body: int, body_length_mm: float, distal_max_mm: float = DISTAL_BODY_MAX_MM,
+                    least: float = 1.2) -> float:
+    """The body growth (>= ``least``) whose distal body segment is at most ``distal_max_mm`` long."""
+    def distal(g):
+        return body_length_mm * (g - 1.0) / (g ** n_body - 1.0)
+
+    lo, hi = least, 4.0
+    if n_body < 2 or distal(lo) <= distal_max_mm:
+        return lo
+    for _ in range(60):  # distal(g) decreases with g
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if distal(mid) > distal_max_mm else (lo, mid)
+    return hi
+
+
+def default_wire(**overrides) -> GuidewireConfig:
+    """The environment's default wire: GuidewireConfig with a 1 N drive, a softer J-tip and a fine distal body.
+
+    * ``insert_force_max_un`` 1e6 (1 N; the wire's own default is 2 N): with 0.2 N or 0.5 N (0.2 N was the earlier
+      setting) the drive could not push the J-tip into the left carotid at any rotation (docs/training.md); 1 N is
+      the order of a clinician's push on a 0.035-inch wire.
+    * ``tip_stiffness_scale`` 0.02: the J-tip's E I is that of a 0.26 mm solid nitinol core (0.7 mm x 0.02^(1/4)),
+      the order of the tapered distal core of a J-tip guidewire, instead of a solid 0.7 mm rod (50x stiffer).
+    * ``body_growth``: at least 1.2, and large enough that the distal body segment is at most DISTAL_BODY_MAX_MM
+      (9 mm): the default 12 + 8 segment wire keeps 1.2 (5.9 mm); a 6-segment body gets 1.6 (8.9 mm instead of
+      23.6 mm). A 24 mm rigid link next to the J-tip cannot follow the wire into a 7 mm artery, and levered over
+      the arch with a 1 N push it sank more than 1 mm into the wall: 2% of random-action steps failed, 0% at 1.6
+      (docs/physics.md).
     """
-    return GuidewireConfig(**{"insert_force_max_un": 2e5, **overrides})
+    kw = {"insert_force_max_un": 1e6, "tip_stiffness_scale": 0.02, **overrides}
+    if "body_growth" not in overrides:
+        c = GuidewireConfig(**kw)
+        body = c.length_mm - (c.tip_length_mm if c.n_tip else 0.0)
+        kw["body_growth"] = body_growth_for(c.n_body, body)
+    return GuidewireConfig(**kw)
 
 
 class NavigationEnv(Env):
@@ -157,6 +193,7 @@ class NavigationEnv(Env):
         self.rot = projection.rotation(config.lao_rad, config.cran_rad)
         # The introducer radius is the anatomy's (its first node is on the introducer branch).
         self.introducer_radius_mm = float(first.node_radius_mm[0])
+        self.n_branches = int(np.max(np.asarray(vessel_tree.seg_branch))) + 1  # static, for the filleted SDF
 
     # --------------------------------------------------------------- Brax interface
     @property
@@ -198,11 +235,16 @@ class NavigationEnv(Env):
         introducer's radius reaching back a whole wire length.
         """
         radius = self.introducer_radius_mm
+        fillet = self.config.ostium_fillet_mm
+        if fillet > 0 and tree.grid is None:
+            lumen = lambda p: vessel.sdf_filleted(tree, p, fillet, self.n_branches)
+        else:
+            lumen = lambda p: vessel.sdf(tree, p)
 
         def fn(p):
             intro = contact_lib.introducer_sdf(p, tree.insertion_point_mm, tree.insertion_dir,
                                                self.wire.length_mm + 10.0, radius)
-            return jnp.minimum(vessel.sdf(tree, p), intro)
+            return jnp.minimum(lumen(p), intro)
 
         return fn
 
