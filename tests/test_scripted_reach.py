@@ -16,10 +16,11 @@ import pytest
 from endojax.anatomy.arch import default_arch
 from endojax.env.navigation import make_env
 
-# (turn [rad], push speed [fraction of v_max]): the rotation window measured on CPU was 0.4-0.7 rad at full speed
-# (benchmarks/raw/scripted_reach_after_fix_cpu_2026-12-13.txt); these variants sit inside it.
+# (turn [rad], push speed [fraction of v_max]). Measured on CPU: turns 0.45-0.65 rad reached at both speeds,
+# 0.35 rad did not (the J lies on the aortic roof), 0.75 rad only at full speed (else the wire enters the LSA)
+# (benchmarks/raw/scripted_reach_jam_diagnosis_cpu_2026-12-13.txt); these variants sit inside that window.
 VARIANTS = [(0.45, 1.0), (0.55, 1.0), (0.65, 1.0), (0.55, 0.7), (0.65, 0.7)]
-STEPS = 50
+STEPS = 60
 
 
 @pytest.fixture(scope="module")
