@@ -1,4 +1,4 @@
-"""Matplotlib figures: anatomies in 3D and in the fluoroscopy projection (host-side only)."""
+"""Matplotlib figures: anatomies in 3D and in the fluoroscopy projection, learning curves (host-side only)."""
 
 from __future__ import annotations
 
@@ -108,5 +108,35 @@ def vessel_figure(tree: VesselTree, carm: projection.CArm = projection.CArm()):
     ax2 = fig.add_subplot(1, 2, 2)
     draw_vessel_2d(ax2, tree, carm.rotation())
     ax2.set_title(f"projection (LAO {np.degrees(carm.lao_rad):.0f} deg, CRAN {np.degrees(carm.cran_rad):.0f} deg)")
+    fig.tight_layout()
+    return fig
+
+
+def training_curve_figure(curve: list[dict], title: str = "", random_success: float | None = None):
+    """Deterministic evaluation success against wall clock and against environment steps.
+
+    curve: the evaluations in order, each a dict with `wall_clock_s` [s, compilation included],
+    `env_steps` (summed over environments) and `success_rate` in [0, 1] (bench_train's JSON `curve`).
+    random_success: a uniform random policy's success on the same seeds, drawn as a dashed line.
+    """
+    if not curve:
+        raise ValueError("training_curve_figure: the curve has no evaluation points")
+    wall = np.array([p["wall_clock_s"] for p in curve], dtype=float)
+    steps = np.array([p["env_steps"] for p in curve], dtype=float)
+    success = 100.0 * np.array([p["success_rate"] for p in curve], dtype=float)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
+    for ax, x, label in ((axes[0], wall / 60.0, "wall clock (min, compilation included)"),
+                         (axes[1], steps / 1e6, "environment steps (millions)")):
+        ax.plot(x, success, "o-", color="#1f77b4", label="trained (deterministic)")
+        if random_success is not None:
+            ax.axhline(100.0 * random_success, color="#7f7f7f", ls="--", label="uniform random")
+        ax.set_xlabel(label)
+        ax.set_xlim(left=0.0)
+        ax.set_ylim(-3.0, 103.0)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("success (%)")
+    axes[1].legend(loc="lower right")
+    if title:
+        fig.suptitle(title)
     fig.tight_layout()
     return fig

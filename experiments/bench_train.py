@@ -4,7 +4,7 @@ throughput of the whole training loop against the environment alone.
     python experiments/bench_train.py --preset cpu-toy --out benchmarks/
     python experiments/bench_train.py --preset gpu-toy --max-wall-s 600 --out benchmarks/
 
-Writes `train_<preset>_<device>.json` and `.md` into --out. The JSON has `device`, `task`,
+Writes `train_<preset>_<device>.json`, `.md` and `.png` (the learning curve) into --out. The JSON has `device`, `task`,
 `wall_clock_s` (compilation included), `env_steps`, `success_rate` (final deterministic
 evaluation), `eval_episodes`, `curve` (one point per evaluation), `train_env_steps_per_s`
 (steady state, per chunk, median), `env_only_env_steps_per_s` (the same number of
@@ -143,7 +143,14 @@ def main(argv=None):
         lines.append(f"| {p['env_steps']} | {p['wall_clock_s']:.1f} | {p['success_rate']:.2f} | "
                      f"{p['return_mean']:.3f} | {p['path_ratio_mean']:.3f} | {p['length_mean']:.1f} |")
     stem.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    print(f"wrote {stem}.json and .md")
+    if out["curve"]:
+        from endojax.figures import plt, training_curve_figure
+
+        fig = training_curve_figure(out["curve"], f"{out['task']}, {hw['device']}",
+                                    out["random_policy_success_rate"])
+        fig.savefig(stem.with_suffix(".png"), dpi=110)
+        plt.close(fig)
+    print(f"wrote {stem}.json, .md and .png")
     return out
 
 

@@ -67,12 +67,22 @@ PRESETS: dict[str, RunPreset] = {
         env_name="NavigationEnv(default arch, LSA, 10-segment wire)",
         description="guidewire to the left subclavian on the default arch; a few minutes on 2 CPU cores",
     ),
+    # Measured on an H200 before the randomisation below: 100% deterministic success from 1.2M env
+    # steps (197 s wall clock, compile included) on (benchmarks/train_gpu-arch-10seg-lccafix_*).
+    # The 10-segment wire: the 20-segment default costs 2.7x per env step (benchmarks/env_nvidia-h200*).
+    # No replay in the checkpoints (4M transitions): resuming this preset is approximate. Domain
+    # randomisation (wire stiffness x0.8-1.2, friction 0.05-0.15, 5% actuator noise; the experiments'
+    # EVAL_RANDOMISATION) so that the 50 evaluation episodes differ: without it the deterministic
+    # simulation repeats one episode 50 times.
     "gpu-arch": RunPreset(
-        make_env=lambda **kw: _arch_env(**{"targets": ("lcca",), "max_steps": 200, **kw}),
-        config=train_preset("gpu", episode_length=200, replay_capacity_episodes=20_000,
-                            total_env_steps=20_000_000, eval_episodes=50),
-        env_name="NavigationEnv(default arch, LCCA, 20-segment wire)",
-        description="fixed arch, left common carotid, 4096 envs on one GPU",
+        make_env=lambda **kw: _arch_env(**{"targets": ("lcca",), "max_steps": 200, "n_body": 6, "n_tip": 4,
+                                           "stiffness_scale_range": (0.8, 1.2), "friction_range": (0.05, 0.15),
+                                           "action_noise_std": 0.05, **kw}),
+        config=train_preset("gpu", num_envs=2048, episode_length=200, replay_capacity_episodes=20_000,
+                            total_env_steps=3_000_000, eval_episodes=50, eval_every_chunks=3,
+                            checkpoint_replay=False),
+        env_name="NavigationEnv(default arch, LCCA, 10-segment wire)",
+        description="fixed arch, left common carotid, 2048 envs on one GPU; about 8 minutes",
     ),
     "gpu-random-arch": RunPreset(
         make_env=lambda **kw: _bank_env(**{"targets": ("bct", "lcca", "lsa"), "max_steps": 200, **kw}),
