@@ -3,26 +3,39 @@
 Builds random feasible instances (curved centrelines, tips inside the tube, intents that are fine,
 that break the curvature limit, or that would leave the tube), solves the *same* discretised
 problem with CasADi nlpsol / IPOPT (multiple shooting, tol 1e-6, exact Hessian) and with
-:func:`endojax.control.nmpc.solve`, and reports the cost gap, constraint violations and time per
-solve. Both costs are evaluated by the same float64 objective.
+:func:`endojax.control.nmpc.solve`, and reports, for each named configuration (``--configs``,
+default ``accurate,fast``; see ``nmpc.named_config``):
+
+* cold quality: cost gap to IPOPT and constraint violations on the instances (one cold solve each);
+* warm-started receding-horizon sequences (``--sequences`` x ``--steps``): the first solve of each
+  by the accurate configuration (an episode start), the rest by this configuration warm-started
+  from the shifted previous solution, the kinematic model as the plant and a drifting intent; every
+  solve compared with IPOPT on the same problem (needs casadi);
+* time of one receding-horizon step (reference + warm-started solve + shift, one jitted batch) per
+  ``--batches`` size; batch 1 is the single-solve latency (median and min).
 
 The problem is non-convex (heading, the two-sided control set, the tube) and IPOPT's answer depends
-on its initial guess, so the reference is the best feasible IPOPT solution over the same three
-kinds of initial guess our solver starts from (the projected intent repeated, u = 0, the
-centreline-following controls).
+on its initial guess, so the reference is the best feasible IPOPT solution over three kinds of
+initial guess (the projected intent repeated, u = 0, the centreline-following controls).
 
-    python experiments/bench_nmpc.py --out benchmarks/                     # CPU, with IPOPT
-    python experiments/bench_nmpc.py --no-ipopt --reference benchmarks/nmpc_ipopt_reference.json \
-        --batches 1,4096 --out OUT/                                         # GPU machine (no casadi)
+CPU (with casadi; also writes the per-instance reference costs nmpc_ipopt_reference.json):
 
-Writes ``nmpc_<device>.json`` and ``.md`` into --out (and, with IPOPT, the per-instance reference
-costs ``nmpc_ipopt_reference.json``, which a run without casadi uses for the cost gap).
+    python experiments/bench_nmpc.py --out benchmarks/
+
+GPU machine (no casadi: cold gaps against the CPU's reference file, warm sequences without an
+IPOPT reference; the two configurations and the fast one with its scan unrolled, batch 4096, one
+compile per configuration; add 1 to --batches for the single-solve latency, one more compile each):
+
+    PYTHONUNBUFFERED=1 python experiments/bench_nmpc.py --no-ipopt --reference benchmarks/nmpc_ipopt_reference.json --batches 4096 --configs accurate,fast,fast:scan_unroll=10 --out $OUT/bench
+
+Writes ``nmpc_<device>.json`` and ``.md`` into --out.
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
+import functools
 import json
 import os
 import platform
@@ -319,6 +332,7 @@ def single_start_gap(j_start, j_best):
     return np.where(np.isfinite(j_start), cost_gap(np.where(np.isfinite(j_start), j_start, 0.0), j_best), 1e9)
 
 
+@functools.lru_cache(maxsize=None)
 def step_fn(config, dtype=jnp.float32):
     """jit of one receding-horizon step for a batch: reference trajectory, warm-started solve, shift.
 
@@ -330,7 +344,7 @@ def step_fn(config, dtype=jnp.float32):
         sol = nmpc.solve(config, x0, url, x_ref, path, warm, w)
         return sol, nmpc.shift(sol)
 
-    return jax.jit(jax.vmap(one))
+    return jax.jit(jax.vmap(one), compiler_options=nmpc.compiler_options())
 
 
 def cold_batch(config, b, dtype=jnp.float32):
@@ -348,7 +362,7 @@ def device_args(sel, config, dtype=jnp.float32):
 
 
 def time_batch(f, args, budget_s: float = 3.0, max_repeats: int = 30):
-    """(compile + first call s, median s per call): repeats fill about ``budget_s``."""
+    """(compile + first call s, median s per call, repeats, min s per call): repeats fill about ``budget_s``."""
     t0 = time.perf_counter()
     jax.block_until_ready(f(*args))
     first = time.perf_counter() - t0
@@ -359,7 +373,7 @@ def time_batch(f, args, budget_s: float = 3.0, max_repeats: int = 30):
         t0 = time.perf_counter()
         jax.block_until_ready(f(*args))
         ts.append(time.perf_counter() - t0)
-    return first, float(np.median(ts)), len(ts)
+    return first, float(np.median(ts)), len(ts), float(np.min(ts))
 
 
 def device_name() -> str:
@@ -425,28 +439,199 @@ def summarise(config, inst, j_ours, box, curv, dc, j_ref, ok):
     return out
 
 
+def plant_step(config, x, u):
+    """float64 numpy kinematic step of states x (n, 5) under controls u (n, 2) (the sequence's plant)."""
+    a, dt = config.smoothing, config.dt_s
+    px, py, vx, vy, th = x.T
+    v, om = u[:, 0], u[:, 1]
+    return np.stack([px + vx * dt, py + vy * dt, a * v * np.cos(th) + (1 - a) * vx,
+                     a * v * np.sin(th) + (1 - a) * vy, th + om * dt], axis=-1)
+
+
+def reference_np(config, x0, path):
+    """(n, H + 1, 5) float64 reference trajectories (as make_instances computes them)."""
+    ref = jax.vmap(lambda x, pth: kinematic.reference_trajectory(x, pth, config.horizon, config.dt_s, config.v_ref_mm_s))
+    with jax.enable_x64(True):
+        return np.asarray(ref(jnp.asarray(x0, jnp.float64), jnp.asarray(path, jnp.float64)))
+
+
+def run_sequence(config, f, big, inst, n_seq, steps, seed, f_first=None):
+    """Receding-horizon sequences: the first n_seq instances, ``steps`` consecutive solves each.
+
+    Step 0 is a cold solve (by ``f_first`` if given, e.g. the accurate configuration at an episode
+    start, else by ``f``); each later one starts from the kinematic plant's state after executing u_0
+    (float64), with the intent perturbed by a random walk (sd 2 mm/s and 0.2 rad/s per step, like a
+    policy's changing intent) and the solver warm-started from the shifted previous solution. Runs
+    through the compiled step ``f`` of batch ``big`` (the sequences tiled), so no extra compile.
+
+    Returns (problems: a dict like make_instances' for all steps x sequences, u (steps * n_seq, H, 2),
+    seconds per step (steps,)).
+    """
+    rng = np.random.default_rng(seed + 1)
+    sel = {k: v[:n_seq] for k, v in inst.items()}
+    x0, u_rl = sel["x0"].copy(), sel["u_rl"].copy()
+    warm = cold_batch(config, big)
+    probs, us, secs = [], [], []
+    for t in range(steps):
+        cur = dict(sel, x0=x0.copy(), u_rl=u_rl.copy(), x_ref=reference_np(config, x0, sel["path"]))
+        xs, w = device_args(tile(cur, big), config)
+        t0 = time.perf_counter()
+        step = f_first if (t == 0 and f_first is not None) else f
+        sol, warm = jax.block_until_ready(step(*xs, warm, w))
+        secs.append(time.perf_counter() - t0)
+        u = np.asarray(sol.u, np.float64)[:n_seq]
+        probs.append(cur)
+        us.append(u)
+        x0 = plant_step(config, x0, u[:, 0])
+        u_rl = u_rl + rng.normal(size=u_rl.shape) * np.array([2.0, 0.2])
+    problems = {k: np.concatenate([p[k] for p in probs]) for k in probs[0]}
+    return problems, np.concatenate(us), np.asarray(secs)
+
+
+def bench_config(name, config, inst, args, batches, j_ref, ok, have_ipopt):
+    """Quality (cold, and along warm-started sequences) and times of one configuration."""
+    it = {"homotopy_rounds": config.homotopy_rounds, "homotopy_iterations": config.homotopy_iterations,
+          "al_rounds": config.outer_iterations, "iterations_per_round": config.inner_iterations,
+          "starts": 1 + len(config.starts),
+          "total_iterations_per_start": int(_total_iterations(config))}
+    out = {"name": name, "iterations": it, "config": {k: v for k, v in vars(config).items()}}
+    print(f"[{name}] {it}", flush=True)
+    # Quality: our float32 solutions (cold start) on the instances, evaluated in float64. The solve runs
+    # through the same compiled step as the largest timed batch when the instances fit in it.
+    big = max(batches + [args.instances])
+    f = step_fn(config)
+    xs, w = device_args(tile(inst, big), config)
+    t0 = time.perf_counter()
+    sol, _ = jax.block_until_ready(f(*xs, cold_batch(config, big), w))
+    out["compile_and_first_call_s"] = time.perf_counter() - t0
+    u_ours = np.asarray(sol.u)[: args.instances]
+    j_ours, box_o, curv_o, dc_o = evaluate(config, inst, u_ours)
+    tol = 1e-3 * config.d_max_mm
+    out["max_violation"] = {"box": float(box_o.max()), "curvature_rad_s": float(curv_o.max()),
+                            "d_c_mm": float(dc_o.max()), "d_c_limit_mm": tol,
+                            "d_c_violated_instances": int(np.sum(dc_o > tol))}
+    out["ours_cost"] = [float(a) for a in j_ours]
+    if j_ref is not None:
+        out.update(summarise(config, inst, j_ours, box_o, curv_o, dc_o, j_ref, ok))
+        print(f"[{name}] cold: cost gap vs IPOPT over {ok.sum()} instances: median {out['median_cost_gap']:.2e}, "
+              f"p95 {out['p95_cost_gap']:.2e}, max {out['max_cost_gap']:.2e}", flush=True)
+    print(f"[{name}] cold: violations: box {box_o.max():.1e}, curvature {curv_o.max():.1e} rad/s, d_C {dc_o.max():.1e} mm "
+          f"({int(np.sum(dc_o > tol))} instances)", flush=True)
+
+    # Warm-started receding-horizon sequences.
+    if args.sequences > 0 and args.steps > 0:
+        n_seq = min(args.sequences, args.instances, big)
+        f_first = step_fn(nmpc.named_config("accurate", **{k: getattr(config, k) for k in PROBLEM_FIELDS}))
+        probs, u_seq, secs = run_sequence(config, f, big, inst, n_seq, args.steps, args.seed, f_first)
+        j_s, box_s, curv_s, dc_s = evaluate(config, probs, u_seq)
+        seq = {"sequences": n_seq, "steps": args.steps, "problems": int(len(j_s)),
+               "batch_of_the_compiled_step": big, "ms_per_step_at_that_batch": 1e3 * float(np.median(secs[1:])) if args.steps > 1 else None,
+               "max_violation": {"box": float(box_s.max()), "curvature_rad_s": float(curv_s.max()),
+                                 "d_c_mm": float(dc_s.max()), "d_c_violated_problems": int(np.sum(dc_s > tol))}}
+        if have_ipopt:
+            print(f"[{name}] IPOPT on the {len(j_s)} problems of the warm-started sequences ...", flush=True)
+            ip = run_ipopt(config, probs, args.points)
+            okk = ip["ok"]
+            gap = cost_gap(j_s, ip["j"])
+            seq.update({"compared_problems": int(okk.sum()),
+                        "median_cost_gap": float(np.median(gap[okk])), "p95_cost_gap": float(np.percentile(gap[okk], 95)),
+                        "max_cost_gap": float(gap[okk].max()),
+                        "fraction_gap_within_5pct": float(np.mean(gap[okk] <= 5e-2)),
+                        "warm_steps_only": {"median_cost_gap": float(np.median(gap[n_seq:][okk[n_seq:]])),
+                                            "p95_cost_gap": float(np.percentile(gap[n_seq:][okk[n_seq:]], 95))}})
+            print(f"[{name}] warm sequences: gap median {seq['median_cost_gap']:.2e}, p95 {seq['p95_cost_gap']:.2e} "
+                  f"(warm steps only: p95 {seq['warm_steps_only']['p95_cost_gap']:.2e})", flush=True)
+        print(f"[{name}] warm sequences: violations box {box_s.max():.1e}, curvature {curv_s.max():.1e}, d_C "
+              f"{dc_s.max():.1e} mm ({int(np.sum(dc_s > tol))} problems)", flush=True)
+        out["warm_sequences"] = seq
+
+    print(f"[{name}] timing one receding-horizon step (reference + warm-started solve + shift):", flush=True)
+    rows = []
+    for b in batches:
+        xs, w = device_args(tile(inst, b), config)
+        fb = f if b == big else step_fn(config)
+        t0 = time.perf_counter()
+        sol, warm = jax.block_until_ready(fb(*xs, cold_batch(config, b), w))  # a previous step to warm-start from
+        first = time.perf_counter() - t0
+        _, sec, n_rep, sec_min = time_batch(fb, (*xs, warm, w), args.time_budget)
+        rows.append({"batch": int(b), "ms_per_step": 1e3 * sec, "ms_per_step_min": 1e3 * sec_min,
+                     "us_per_solve": 1e6 * sec / b, "compile_and_first_call_s": first, "repeats": n_rep,
+                     "load_average": os.getloadavg()[0]})
+        if b == 1 and have_ipopt and args.interleaved > 0:
+            rows[-1]["interleaved_with_ipopt"] = interleaved_timing(config, fb, (*xs, warm, w), inst, args)
+            it_ = rows[-1]["interleaved_with_ipopt"]
+            print(f"  interleaved with IPOPT (same load): ours {it_['ours_ms_median']:.3f} ms, IPOPT "
+                  f"{it_['ipopt_ms_median']:.2f} ms (from u = 0): IPOPT / ours = {it_['ratio_of_medians']:.1f}", flush=True)
+        print(f"  batch {b:5d}: {1e3 * sec:10.3f} ms per step (min {1e3 * sec_min:.3f}), {1e6 * sec / b:9.2f} us per "
+              f"solve ({n_rep} repeats; compile + first call {first:.1f} s; load {os.getloadavg()[0]:.1f})", flush=True)
+    out["batches"] = rows
+    single = [r for r in rows if r["batch"] == 1]
+    if single:
+        out["ours_single_ms"] = single[0]["ms_per_step"]
+        out["ours_single_ms_min"] = single[0]["ms_per_step_min"]
+    return out
+
+
+def interleaved_timing(config, f, args_f, inst, args):
+    """Our single solve and one IPOPT solve (from u = 0, of instance i) alternately, ``args.interleaved``
+    times each, so that both see the same machine load; medians and their ratio."""
+    ref = IpoptReference(config, args.points)
+    guesses = initial_guesses(config, inst)
+    ours, theirs = [], []
+    for r in range(args.interleaved):
+        i = r % inst["x0"].shape[0]
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*args_f))
+        ours.append(time.perf_counter() - t0)
+        _, _, dt = ref.solve(inst["x0"][i], inst["u_rl"][i], inst["x_ref"][i], inst["path"][i], inst["lam"][i],
+                             guesses[1, i])
+        theirs.append(dt)
+    return {"pairs": int(args.interleaved), "ours_ms_median": 1e3 * float(np.median(ours)),
+            "ipopt_ms_median": 1e3 * float(np.median(theirs)), "ipopt_start": "u = 0",
+            "ratio_of_medians": float(np.median(theirs) / np.median(ours)),
+            "load_average": os.getloadavg()[0]}
+
+
+def _total_iterations(config):
+    n_h = config.homotopy_rounds
+    return (n_h * (config.homotopy_iterations or config.inner_iterations)
+            + (config.outer_iterations - n_h) * config.inner_iterations)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--horizon", type=int, default=20)
     ap.add_argument("--instances", type=int, default=200)
+    ap.add_argument("--configs", type=str, default="accurate,fast",
+                    help="comma list of named configurations (nmpc.named_config: accurate, fast), each optionally "
+                         "with overrides, e.g. fast:scan_unroll=10")
     ap.add_argument("--batches", type=str, default="1,64,256", help="batch sizes to time (comma list)")
     ap.add_argument("--points", type=int, default=32, help="centreline polyline points M")
+    ap.add_argument("--sequences", type=int, default=40, help="warm-started receding-horizon sequences (0: none)")
+    ap.add_argument("--steps", type=int, default=8, help="solves per sequence (the first cold)")
+    ap.add_argument("--interleaved", type=int, default=100,
+                    help="single-solve timing: this many (ours, IPOPT) pairs alternately, under the same load (0: none)")
     ap.add_argument("--no-ipopt", action="store_true", help="skip CasADi/IPOPT (e.g. on a GPU machine without casadi)")
     ap.add_argument("--reference", type=str, default="",
                     help="with --no-ipopt: per-instance IPOPT costs (nmpc_ipopt_reference.json) for the cost gap")
-    ap.add_argument("--set", action="append", metavar="KEY=VALUE", help="NMPCConfig override (repeatable)")
+    ap.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="NMPCConfig override applied to every configuration (repeatable)")
     ap.add_argument("--time-budget", type=float, default=3.0, help="seconds of repeats per batch size")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=str, default="benchmarks/")
     args = ap.parse_args(argv)
 
-    config = nmpc.default_config(horizon=args.horizon, **parse_overrides(args.set))
+    names = [n for n in args.configs.split(",") if n]
+    overrides = parse_overrides(args.set)
+    configs = {n: config_from_spec(n, horizon=args.horizon, **overrides) for n in names}
+    problem = lambda c: {k: v for k, v in vars(c).items() if k in PROBLEM_FIELDS}  # noqa: E731
+    base = configs[names[0]]
+    if any(problem(c) != problem(base) for c in configs.values()):
+        raise SystemExit("--configs: the configurations must pose the same problem (only solver settings may differ)")
     dev = device_name()
     t_start = time.time()
-    print(f"device: {dev}  horizon {config.horizon}  {config.method}: {config.homotopy_rounds} homotopy rounds x "
-          f"{config.homotopy_iterations} + {config.outer_iterations - config.homotopy_rounds} AL rounds x "
-          f"{config.inner_iterations} iterations, {1 + len(config.starts)} starts", flush=True)
-    inst = make_instances(args.seed, args.instances, config, args.points)
+    print(f"device: {dev}  horizon {base.horizon}  configurations {names}", flush=True)
+    inst = make_instances(args.seed, args.instances, base, args.points)
     batches = [int(b) for b in args.batches.split(",") if b]
     result = {
         "device": dev,
@@ -454,40 +639,19 @@ def main(argv=None):
         "load_average_at_start": list(os.getloadavg()),
         "jax": jax.__version__,
         "dtype": "float32",
-        "horizon": config.horizon,
+        "horizon": base.horizon,
         "instances": int(args.instances),
         "seed": int(args.seed),
         "path_points": int(args.points),
-        "iterations": {"homotopy_rounds": config.homotopy_rounds, "homotopy_iterations": config.homotopy_iterations,
-                       "al_rounds": config.outer_iterations, "iterations_per_round": config.inner_iterations,
-                       "starts": 1 + len(config.starts)},
-        "config": {k: v for k, v in vars(config).items()},
         "instance_redraws_mean": float(inst["redraws"].mean()),
     }
-
-    # Quality: our float32 solutions (cold start) on the instances, evaluated in float64. The solve runs
-    # through the same compiled step as the largest timed batch when the instances fit in it.
-    big = max(batches + [args.instances])
-    f = step_fn(config)
-    sel = tile(inst, big)
-    xs, w = device_args(sel, config)
-    t0 = time.perf_counter()
-    sol, _ = jax.block_until_ready(f(*xs, cold_batch(config, big), w))
-    result["compile_and_first_call_s"] = time.perf_counter() - t0
-    u_ours = np.asarray(sol.u)[: args.instances]
-    j_ours, box_o, curv_o, dc_o = evaluate(config, inst, u_ours)
-    tol = 1e-3 * config.d_max_mm
-    result["max_violation"] = {"box": float(box_o.max()), "curvature_rad_s": float(curv_o.max()),
-                               "d_c_mm": float(dc_o.max()), "d_c_limit_mm": tol,
-                               "d_c_violated_instances": int(np.sum(dc_o > tol))}
-    result["ours_cost"] = [float(a) for a in j_ours]
 
     j_ref = ok = None
     if not args.no_ipopt:
         print("IPOPT from 3 initial guesses per instance ...", flush=True)
-        ip = run_ipopt(config, inst, args.points)
+        ip = run_ipopt(base, inst, args.points)
         j_ref, ok = ip["j"], ip["ok"]
-        j_int, box_i, curv_i, dc_i = evaluate(config, inst, np.where(ok[:, None, None], ip["u"], 0.0))
+        j_int, box_i, curv_i, dc_i = evaluate(base, inst, np.where(ok[:, None, None], ip["u"], 0.0))
         statuses = ip["status"].reshape(-1).tolist()
         result.update({
             "ipopt_status_counts": {s: statuses.count(s) for s in sorted(set(statuses))},
@@ -498,6 +662,7 @@ def main(argv=None):
             "ipopt_ms_per_solve_from_intent": 1e3 * float(np.median(ip["seconds"][0])),
             "ipopt_ms_p95": 1e3 * float(np.percentile(ip["seconds"], 95)),
             "ipopt_ms_three_starts_median": 1e3 * float(np.median(ip["seconds"].sum(0))),
+            "ipopt_load_average_after": os.getloadavg()[0],
             "ipopt_max_violation": {"box": float(box_i[ok].max()), "curvature_rad_s": float(curv_i[ok].max()),
                                     "d_c_mm": float(dc_i[ok].max())},
             # A failed start counts as a gap of 1e9 (so it sits in the upper percentiles).
@@ -510,52 +675,29 @@ def main(argv=None):
         os.makedirs(args.out, exist_ok=True)
         ref_path = os.path.join(args.out, "nmpc_ipopt_reference.json")
         with open(ref_path, "w") as fh:
-            json.dump({"seed": args.seed, "instances": args.instances, "horizon": config.horizon,
+            json.dump({"seed": args.seed, "instances": args.instances, "horizon": base.horizon,
                        "path_points": args.points, "j_ipopt": [float(a) if np.isfinite(a) else None for a in j_ref]},
                       fh, indent=0)
-        print(f"wrote {ref_path}")
+        print(f"wrote {ref_path}; IPOPT median {result['ipopt_ms_per_solve']:.1f} ms per solve", flush=True)
     elif args.reference:
         with open(args.reference) as fh:
             ref = json.load(fh)
         same = (ref["seed"], ref["instances"], ref["horizon"], ref["path_points"]) == (
-            args.seed, args.instances, config.horizon, args.points)
+            args.seed, args.instances, base.horizon, args.points)
         if not same:
             raise SystemExit(f"--reference {args.reference} was made for other instances: {ref}")
         j_ref = np.array([np.inf if a is None else a for a in ref["j_ipopt"]])
         ok = np.isfinite(j_ref)
         result["reference_file"] = args.reference
-    if j_ref is not None:
-        result.update(summarise(config, inst, j_ours, box_o, curv_o, dc_o, j_ref, ok))
-        result["max_violation_compared"] = {
-            "box": float(box_o[ok].max()), "curvature_rad_s": float(curv_o[ok].max()),
-            "d_c_mm": float(dc_o[ok].max()), "d_c_violated_instances": int(np.sum(dc_o[ok] > tol))}
-        print(f"cost gap vs IPOPT over {ok.sum()} instances: median {result['median_cost_gap']:.2e}, "
-              f"p95 {result['p95_cost_gap']:.2e}, max {result['max_cost_gap']:.2e}", flush=True)
-    print(f"violations: box {box_o.max():.1e}, curvature {curv_o.max():.1e} rad/s, d_C {dc_o.max():.1e} mm", flush=True)
 
-    print("timing one receding-horizon step (reference + warm-started solve + shift):", flush=True)
-    rows = []
-    for b in batches:
-        sel = tile(inst, b)
-        xs, w = device_args(sel, config)
-        fb = f if b == big else step_fn(config)
-        t0 = time.perf_counter()
-        sol, warm = jax.block_until_ready(fb(*xs, cold_batch(config, b), w))  # a previous step to warm-start from
-        first = time.perf_counter() - t0
-        _, sec, n_rep = time_batch(fb, (*xs, warm, w), args.time_budget)
-        rows.append({"batch": int(b), "ms_per_step": 1e3 * sec, "us_per_solve": 1e6 * sec / b,
-                     "compile_and_first_call_s": first, "repeats": n_rep})
-        print(f"  batch {b:5d}: {1e3 * sec:10.3f} ms per step, {1e6 * sec / b:9.2f} us per solve "
-              f"({n_rep} repeats; compile + first call {first:.1f} s)", flush=True)
-    result["batches"] = rows
+    result["configs"] = {}
+    for n in names:
+        result["configs"][n] = bench_config(n, configs[n], inst, args, batches, j_ref, ok, not args.no_ipopt)
     result["load_average_at_end"] = list(os.getloadavg())
     result["wall_s"] = time.time() - t_start
-    single = [r for r in rows if r["batch"] == 1]
-    if single:
-        result["ours_single_ms"] = single[0]["ms_per_step"]
 
     os.makedirs(args.out, exist_ok=True)
-    stem = os.path.join(args.out, f"nmpc_{slug(dev)}" + ("" if config.horizon == 20 else f"_h{config.horizon}"))
+    stem = os.path.join(args.out, f"nmpc_{slug(dev)}" + ("" if base.horizon == 20 else f"_h{base.horizon}"))
     with open(stem + ".json", "w") as fh:
         json.dump(result, fh, indent=1, default=float)
     with open(stem + ".md", "w") as fh:
@@ -564,77 +706,110 @@ def main(argv=None):
     return result
 
 
+def config_from_spec(spec: str, **overrides) -> nmpc.NMPCConfig:
+    """A configuration from ``name`` or ``name:key=value:key=value`` (nmpc.named_config + overrides)."""
+    name, *items = spec.split(":")
+    return nmpc.named_config(name, **{**overrides, **parse_overrides(items)})
+
+
+# The fields that define the optimisation problem (the rest are solver settings).
+PROBLEM_FIELDS = ("horizon", "dt_s", "smoothing", "v_min_mm_s", "v_max_mm_s", "omega_min_rad_s", "omega_max_rad_s",
+                  "kappa_max_rad_mm", "eps_mm_s", "d_max_mm", "v_ref_mm_s", "lambda_mpc", "q_position_per_mm2",
+                  "q_velocity_s2_per_mm2", "q_heading_per_rad2", "terminal_weight", "r_v_s2_per_mm2",
+                  "r_omega_s2_per_rad2")
+
+
 def markdown(r) -> str:
-    it = r["iterations"]
+    names = list(r["configs"])
     lines = [
         f"# NMPC refinement benchmark: {r['device']}",
         "",
         f"jax {r['jax']}, {r['dtype']}, horizon H = {r['horizon']}, {r['instances']} random feasible instances "
-        f"(seed {r['seed']}), centreline M = {r['path_points']} points. Solver: projected Gauss-Newton, "
-        f"{it['homotopy_rounds']} homotopy rounds x {it['homotopy_iterations']} + "
-        f"{it['al_rounds'] - it['homotopy_rounds']} AL rounds x {it['iterations_per_round']} iterations, "
-        f"{it['starts']} starts. Command: `{r['command']}`.",
+        f"(seed {r['seed']}), centreline M = {r['path_points']} points. Command: `{r['command']}`. "
+        f"1-minute load average at start / end: {r['load_average_at_start'][0]:.1f} / {r['load_average_at_end'][0]:.1f} "
+        f"(other jobs on a shared machine inflate the times); whole run {r['wall_s']:.0f} s.",
+        "",
+        "Configurations (`nmpc.named_config`): " + "; ".join(
+            f"**{n}**: {c['iterations']['starts']} start(s) x {c['iterations']['total_iterations_per_start']} "
+            f"projected Gauss-Newton iterations ({c['iterations']['al_rounds']} AL rounds, "
+            f"{c['iterations']['homotopy_rounds']} of them homotopy)" for n, c in r["configs"].items()) + ".",
         "",
     ]
-    mv = r["max_violation"]
-    if "median_cost_gap" in r:
-        iv = r.get("ipopt_max_violation")
-        ip = lambda key, fmt: (format(iv[key], fmt) if iv else "-")  # noqa: E731
-        ipms = f"{r['ipopt_ms_per_solve']:.2f} (median of one start)" if "ipopt_ms_per_solve" in r else "-"
+    has_gap = "median_cost_gap" in r["configs"][names[0]]
+    ipms = f"{r['ipopt_ms_per_solve']:.1f} ms" if "ipopt_ms_per_solve" in r else "-"
+    head = "| quantity | " + " | ".join(names) + " | target |"
+    lines += [head, "|---" * (len(names) + 2) + "|"]
+    C = [r["configs"][n] for n in names]
+
+    def row(label, fn, target):
+        lines.append(f"| {label} | " + " | ".join(fn(c) for c in C) + f" | {target} |")
+
+    if has_gap:
+        row("cold: median cost gap vs IPOPT", lambda c: f"{c['median_cost_gap']:.2e}", "<= 1e-2")
+        row("cold: p95 cost gap", lambda c: f"{c['p95_cost_gap']:.2e} ({100 * c['fraction_gap_within_5pct']:.1f}% within 5%)",
+            "<= 5e-2")
+    row("cold: max box / curvature violation", lambda c: f"{c['max_violation']['box']:.1e} / "
+        f"{c['max_violation']['curvature_rad_s']:.1e}", "<= 1e-6")
+    row("cold: max d_C violation (mm)", lambda c: f"{c['max_violation']['d_c_mm']:.1e} "
+        f"({c['max_violation']['d_c_violated_instances']} > limit)", f"<= {C[0]['max_violation']['d_c_limit_mm']:.0e}")
+    if all("warm_sequences" in c for c in C):
+        s0 = C[0]["warm_sequences"]
+        if "median_cost_gap" in s0:
+            row(f"warm sequences ({s0['sequences']} x {s0['steps']} solves): median / p95 gap",
+                lambda c: f"{c['warm_sequences']['median_cost_gap']:.2e} / {c['warm_sequences']['p95_cost_gap']:.2e}",
+                "<= 1e-2 / 5e-2")
+            row("warm steps only (1..): p95 gap", lambda c: f"{c['warm_sequences']['warm_steps_only']['p95_cost_gap']:.2e}",
+                "<= 5e-2")
+        row("warm sequences: max box / curvature / d_C (mm)", lambda c: "{:.1e} / {:.1e} / {:.1e} ({} > limit)".format(
+            c["warm_sequences"]["max_violation"]["box"], c["warm_sequences"]["max_violation"]["curvature_rad_s"],
+            c["warm_sequences"]["max_violation"]["d_c_mm"], c["warm_sequences"]["max_violation"]["d_c_violated_problems"]),
+            "")
+    if all("ours_single_ms" in c for c in C):
+        row("single solve (ms, median / min)", lambda c: f"{c['ours_single_ms']:.3f} / {c['ours_single_ms_min']:.3f}",
+            f"< 0.5 (IPOPT {ipms} median of the reference solves)")
+    if all("interleaved_with_ipopt" in c["batches"][0] for c in C if c["batches"] and c["batches"][0]["batch"] == 1) \
+            and all(c["batches"] and c["batches"][0]["batch"] == 1 for c in C):
+        row("single solve interleaved with IPOPT (u = 0 start): ours / IPOPT ms, IPOPT / ours",
+            lambda c: "{:.3f} / {:.2f}, {:.1f}x".format(c["batches"][0]["interleaved_with_ipopt"]["ours_ms_median"],
+                                                        c["batches"][0]["interleaved_with_ipopt"]["ipopt_ms_median"],
+                                                        c["batches"][0]["interleaved_with_ipopt"]["ratio_of_medians"]),
+            ">= 10x")
+    for b in [row_["batch"] for row_ in C[0]["batches"] if row_["batch"] != 1]:
+        def cell(c, b=b):
+            x = [q for q in c["batches"] if q["batch"] == b]
+            return f"{x[0]['ms_per_step']:.3f} ms ({x[0]['us_per_solve']:.2f} us/solve)" if x else "-"
+        row(f"batch {b}: one receding-horizon step", cell, "<= 1 ms at 4096 (GPU)")
+    lines.append("")
+    lines.append("A receding-horizon step: the reference trajectory, one warm-started solve per environment and the "
+                 "shift, as one jitted batch (fixed work: warm starts change the answer, not the time). Times are "
+                 "medians of repeats (min alongside for the single solve); the load average during each timing is in "
+                 "the JSON.")
+    lines.append("")
+    if "ipopt_status_counts" in r:
         lines += [
-            "| quantity | ours | CasADi + IPOPT (tol 1e-6) | target |",
-            "|---|---|---|---|",
-            f"| median cost gap (J_ours - J_ipopt) / J_ipopt | {r['median_cost_gap']:.2e} | 0 | <= 1e-2 |",
-            f"| p95 cost gap | {r['p95_cost_gap']:.2e} | 0 | <= 5e-2 |",
-            f"| max box violation | {mv['box']:.1e} | {ip('box', '.1e')} | <= 1e-6 |",
-            f"| max curvature violation (rad/s) | {mv['curvature_rad_s']:.1e} | {ip('curvature_rad_s', '.1e')} | <= 1e-6 |",
-            f"| max d_C violation (mm) | {mv['d_c_mm']:.1e} ({mv['d_c_violated_instances']} instances > limit) | "
-            f"{ip('d_c_mm', '.1e')} | <= {mv['d_c_limit_mm']:.0e} |",
-            f"| ms per solve (single) | {r.get('ours_single_ms', float('nan')):.3f} | {ipms} | < 0.5, >= 10x faster |",
-            "",
-            f"Cost gaps over the {r['compared_instances']} instances where IPOPT found a feasible solution (J_ipopt "
-            f"floored at {r['gap_floor']:g}); violations over all {r['instances']}. Gap within 1%: "
-            f"{100 * r['fraction_gap_within_1pct']:.1f}% of instances, within 5%: "
-            f"{100 * r['fraction_gap_within_5pct']:.1f}%, ours better by > 1%: "
-            f"{100 * r['fraction_ours_better_by_1pct']:.1f}%; max gap {r['max_cost_gap']:.2f}.",
+            f"IPOPT reference: the best feasible of 3 IPOPT solves per instance (from the projected intent, "
+            f"u = 0, the centreline-following controls); statuses {r['ipopt_status_counts']}; best start "
+            f"{r['ipopt_best_start_counts']}. A single IPOPT start against that best: "
+            + ", ".join(f"{k} median {v['median']:.1e} / p95 {v['p95']:.2f} ({v['failed']} failed)"
+                        for k, v in r["ipopt_single_start_cost_gap_vs_best"].items())
+            + f". IPOPT time per solve: median {r['ipopt_ms_per_solve']:.1f} ms (from the intent "
+            f"{r['ipopt_ms_per_solve_from_intent']:.1f} ms), p95 {r['ipopt_ms_p95']:.1f} ms, three starts "
+            f"{r['ipopt_ms_three_starts_median']:.1f} ms.",
             "",
         ]
-        if "ipopt_status_counts" in r:
-            lines += [
-                f"IPOPT reference: the best feasible of 3 IPOPT solves per instance (from the projected intent, "
-                f"u = 0, the centreline-following controls); statuses {r['ipopt_status_counts']}; best start "
-                f"{r['ipopt_best_start_counts']}. A single IPOPT start against that best: "
-                + ", ".join(f"{k} median {v['median']:.1e} / p95 {v['p95']:.2f} ({v['failed']} failed)"
-                            for k, v in r["ipopt_single_start_cost_gap_vs_best"].items())
-                + f". IPOPT time per solve: median {r['ipopt_ms_per_solve']:.1f} ms (from the intent "
-                f"{r['ipopt_ms_per_solve_from_intent']:.1f} ms), p95 {r['ipopt_ms_p95']:.1f} ms, three starts "
-                f"{r['ipopt_ms_three_starts_median']:.1f} ms.",
-                "",
-            ]
-        else:
-            lines += [f"IPOPT costs from `{r.get('reference_file')}` (same instances, made on the CPU).", ""]
-        lines += ["| lambda_MPC | n | median gap | p95 gap | d_C violated |", "|---|---|---|---|---|"]
-        for lam, row in r["cost_gap_by_lambda"].items():
-            lines.append(f"| {lam} | {row['n']} | {row['median_cost_gap']:.2e} | {row['p95_cost_gap']:.2e} | {row['dc_violated']} |")
-        lines += ["", "| intent kind | n | median gap | p95 gap |", "|---|---|---|---|"]
-        for kind, row in r["cost_gap_by_kind"].items():
-            lines.append(f"| {kind} | {row['n']} | {row['median_cost_gap']:.2e} | {row['p95_cost_gap']:.2e} |")
-        lines.append("")
-    else:
-        lines += [
-            f"Max violations (ours): box {mv['box']:.1e}, curvature {mv['curvature_rad_s']:.1e} rad/s, "
-            f"d_C {mv['d_c_mm']:.1e} mm (limit {mv['d_c_limit_mm']:.0e}). No IPOPT comparison in this run.",
-            "",
-        ]
-    lines += [f"1-minute load average at start / end: {r['load_average_at_start'][0]:.1f} / "
-              f"{r['load_average_at_end'][0]:.1f} (other jobs on a shared machine inflate the times). "
-              f"Compile + first call of the largest batch: {r['compile_and_first_call_s']:.1f} s; whole run "
-              f"{r['wall_s']:.0f} s.", ""]
-    lines += ["| batch | ms per receding-horizon step | us per solve | repeats |", "|---|---|---|---|"]
-    for row in r["batches"]:
-        lines.append(f"| {row['batch']} | {row['ms_per_step']:.3f} | {row['us_per_solve']:.2f} | {row['repeats']} |")
-    lines += ["", "A receding-horizon step: the reference trajectory, one warm-started solve per environment "
-              "(fixed work: warm starts change the answer, not the time) and the shift, as one jitted batch."]
+    elif "reference_file" in r:
+        lines += [f"IPOPT costs from `{r['reference_file']}` (same instances, made on the CPU); the warm "
+                  "sequences have no IPOPT reference here (their states depend on this run's solutions).", ""]
+    if has_gap:
+        for n, c in zip(names, C):
+            lines += [f"**{n}**, cold, by lambda_MPC and by intent kind:", "",
+                      "| lambda_MPC | n | median gap | p95 gap | d_C violated |", "|---|---|---|---|---|"]
+            for lam, rw in c["cost_gap_by_lambda"].items():
+                lines.append(f"| {lam} | {rw['n']} | {rw['median_cost_gap']:.2e} | {rw['p95_cost_gap']:.2e} | {rw['dc_violated']} |")
+            lines += ["", "| intent kind | n | median gap | p95 gap |", "|---|---|---|---|"]
+            for kind, rw in c["cost_gap_by_kind"].items():
+                lines.append(f"| {kind} | {rw['n']} | {rw['median_cost_gap']:.2e} | {rw['p95_cost_gap']:.2e} |")
+            lines.append("")
     return "\n".join(lines) + "\n"
 
 

@@ -149,6 +149,50 @@ def test_constraints_hold_on_random_instances_default_horizon():
     assert np.mean(d_naive > cfg.d_max_mm) > 0.3
 
 
+def test_named_configs_and_fast_config_constraints_hold():
+    assert nmpc.named_config("accurate") == nmpc.default_config()
+    fast = nmpc.named_config("fast")
+    assert fast == nmpc.NMPCConfig.fast() and fast.starts == () and fast.homotopy_rounds == 0
+    with pytest.raises(ValueError, match="unknown configuration"):
+        nmpc.named_config("slow")
+    # The fast settings keep the control constraints exact (projection) and, on a short receding-horizon
+    # run warm-started from its own shifted solutions, the tip in the tube.
+    rng = np.random.default_rng(4)
+    n = 8
+    paths = _arc_paths(rng, n)
+    x = jnp.asarray(_on_path_states(rng, paths))
+    u_rl = jnp.asarray(rng.uniform([-45.0, -4.0], [45.0, 4.0], (n, 2)))
+    warm = _cold(fast, n)
+    for _ in range(4):
+        sol, _ = _solve(fast, x, u_rl, jnp.asarray(paths), warm=warm)
+        u = np.asarray(sol.u)
+        assert np.all(u >= fast.u_min - 1e-9) and np.all(u <= fast.u_max + 1e-9)
+        curv = np.abs(u[..., 1]) - fast.kappa_max_rad_mm * (np.abs(u[..., 0]) + fast.eps_mm_s)
+        assert curv.max() <= 1e-9
+        d = np.asarray(jax.vmap(K.distance_to_polyline)(sol.x[:, 2:, :2], jnp.asarray(paths)))
+        assert d.max() <= fast.d_max_mm * (1 + 1e-3)
+        x = K.step(x, sol.u[:, 0], fast.dt_s, fast.smoothing)
+        warm = jax.vmap(nmpc.shift)(sol)
+
+
+def test_keep_starts_prunes_after_the_homotopy_rounds():
+    # keep_starts = 2: all starts through the homotopy rounds, the best two after; constraints still
+    # exact, and the reported start is one of the original starts (or the braking fallback).
+    cfg = SMALL.replace(keep_starts=2, outer_iterations=4, homotopy_rounds=1)
+    rng = np.random.default_rng(6)
+    n = 8
+    paths = _arc_paths(rng, n)
+    x0 = _on_path_states(rng, paths)
+    u_rl = rng.uniform([-45.0, -4.0], [45.0, 4.0], (n, 2))
+    sol, _ = _solve(cfg, jnp.asarray(x0), jnp.asarray(u_rl), jnp.asarray(paths))
+    u = np.asarray(sol.u)
+    assert np.all(u >= cfg.u_min - 1e-9) and np.all(u <= cfg.u_max + 1e-9)
+    assert (np.abs(u[..., 1]) - cfg.kappa_max_rad_mm * (np.abs(u[..., 0]) + cfg.eps_mm_s)).max() <= 1e-9
+    assert np.all(np.asarray(sol.start) >= 0) and np.all(np.asarray(sol.start) <= 1 + len(cfg.starts))
+    d = np.asarray(jax.vmap(K.distance_to_polyline)(sol.x[:, 2:, :2], jnp.asarray(paths)))
+    assert d.max() <= cfg.d_max_mm * (1 + 1e-3)
+
+
 def test_gauss_newton_model_matches_the_residual_jacobian():
     # The structured O(H^2) model equals J^T J (+ the AL rows) built from jax.jacfwd of the residuals.
     cfg = SMALL
@@ -161,8 +205,7 @@ def test_gauss_newton_model_matches_the_residual_jacobian():
                                                      q=jnp.asarray([0.04, 0.03, 1e-3, 2e-3, 1.0]))
     mats = K.rollout_matrices(h, cfg.dt_s, cfg.smoothing)
     d = nmpc._Data(x0, jnp.asarray([20.0, 0.5]), x_ref, K.polyline_segments(path), nmpc._state_weights(cfg, w),
-                   (1 - w.lambda_mpc) * w.r, w.r)
-    d = d._replace(gram=nmpc._gram(cfg, mats, d.sw))
+                   (1 - w.lambda_mpc) * w.r, w.r, jnp.full((h - 1,), cfg.d_max_mm * (1 - cfg.d_backoff)))
     # Around the centreline-following controls, so that the tip leaves the tube late in the horizon.
     u = nmpc.reference_controls(cfg, x0, x_ref) + jnp.asarray(rng.normal(size=(h, 2)) * [3.0, 0.3])
     mu = jnp.where(jnp.arange(h - 1) % 2 == 0, 3.0, 0.0)
@@ -215,7 +258,10 @@ def test_lambda_zero_returns_the_projected_intent():
 
 
 def test_warm_start_lowers_the_cost_at_fixed_iterations():
-    short = SMALL.replace(outer_iterations=1, inner_iterations=1, homotopy_rounds=0, starts=())
+    # One iteration, without the fallback candidates and the feasible polish of the selection (they
+    # would make up for part of the cold start's missing iterations: this compares the iterations).
+    short = SMALL.replace(outer_iterations=1, inner_iterations=1, homotopy_rounds=0, starts=(), fallback_scales=(),
+                          polish_iterations=0)
     rng = np.random.default_rng(3)
     n = 8
     paths = _arc_paths(rng, n)
@@ -236,7 +282,9 @@ def test_gradients_of_u0_match_finite_differences():
     path = jnp.stack([jnp.linspace(0.0, 40.0, 11), 2.0 * jnp.sin(jnp.linspace(0.0, 2.0, 11))], -1)
     x0 = jnp.array([1.0, 0.4, 8.0, 1.0, 0.15])
     u_rl = jnp.array([18.0, 1.1])
-    w0 = nmpc.cost_weights(cfg, jnp.float64)._replace(lambda_mpc=jnp.asarray(0.3))
+    flat_w, unflat = jax.flatten_util.ravel_pytree(
+        nmpc.cost_weights(cfg, jnp.float64)._replace(lambda_mpc=jnp.asarray(0.3)))
+    w0 = unflat(flat_w)  # the leaf types of unflat(v) below, so that the jitted loss compiles once
     c = jnp.array([1.0, 7.0])
 
     def loss(u_rl, x0, w):
@@ -245,7 +293,6 @@ def test_gradients_of_u0_match_finite_differences():
 
     f = jax.jit(loss)
     grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(u_rl, x0, w0)
-    flat_w, unflat = jax.flatten_util.ravel_pytree(w0)
     cases = [("u_rl", u_rl, lambda v: f(v, x0, w0), grads[0]),
              ("x0", x0, lambda v: f(u_rl, v, w0), grads[1]),
              ("weights", flat_w, lambda v: f(u_rl, x0, unflat(v)), jax.flatten_util.ravel_pytree(grads[2])[0])]
@@ -313,3 +360,58 @@ def test_refine_unbatched_policy_and_shape_errors():
     assert u.shape == (2,) and info.plan_xy.shape == (11, 2) and int(carry.policy) == 1
     with pytest.raises(ValueError, match="tip_state must be"):
         act(jnp.zeros(3), carry, jnp.zeros(4), path)
+
+
+# The evaluation's quick NMPC (endojax.evaluation: horizon 8, 1 + 2 AL rounds of 10 iterations,
+# d_max 12 mm, no retraction) and a start like the env's reset: the J-tip 10.9 mm off the centreline
+# (0.9 d_max), at rest, heading 1.33 rad away from it. There the AL ends outside the tube from
+# every start, and braking (u = 0) was the only feasible candidate: the refined action was u = 0
+# for every lambda and intent (tests/test_evaluation.py::test_lane_semantics caught it in the env).
+NEAR_WALL = nmpc.default_config(horizon=8, outer_iterations=2, inner_iterations=10, homotopy_rounds=1,
+                                homotopy_iterations=10, d_max_mm=12.0, v_min_mm_s=0.0)
+
+
+@functools.lru_cache(maxsize=None)
+def _near_wall_step():
+    cfg = NEAR_WALL
+    path = jnp.stack([jnp.linspace(0.0, 120.0, 41), jnp.zeros(41)], -1)
+
+    @jax.jit
+    def step(x0, u_rl, lam):
+        w = nmpc.cost_weights(cfg, jnp.float64)._replace(lambda_mpc=lam)
+        act = refine(lambda obs, c: (u_rl, c), cfg, w)
+        u, _, info = act(jnp.zeros(1), init_carry((), cfg, (), jnp.float64), x0, path)
+        x_ref = K.reference_trajectory(x0, path, cfg.horizon, cfg.dt_s, cfg.v_ref_mm_s)
+        sol = nmpc.solve(cfg, x0, u_rl, x_ref, path, None, w)
+        return u, info, sol.u, x_ref
+
+    @jax.jit
+    def cost(u, x0, u_rl, x_ref, lam):
+        return nmpc.objective(cfg, u, x0, u_rl, x_ref, nmpc.cost_weights(cfg, jnp.float64)._replace(lambda_mpc=lam))[0]
+
+    return step, cost, path
+
+
+@pytest.mark.parametrize("offset_mm", [10.9, 12.5])  # near the bound (feasible), and beyond it (infeasible)
+def test_refined_action_depends_on_lambda_near_the_tube_boundary(offset_mm):
+    cfg = NEAR_WALL
+    step, cost, path = _near_wall_step()
+    x0 = jnp.asarray([20.0, offset_mm, 0.0, 0.0, 1.33])
+    u_rl = jnp.asarray([30.0, -2.0])
+    braking_d = offset_mm  # at rest: stopping leaves the tip where it is
+    out = {lam: step(x0, u_rl, lam) for lam in (0.1, 1.0)}
+    zero = jnp.zeros((cfg.horizon, 2))
+    for lam, (u, info, plan, x_ref) in out.items():
+        assert float(info.box_violation) <= 1e-9 and float(info.curvature_violation_rad_s) <= 1e-9
+        d = np.asarray(K.distance_to_polyline(info.plan_xy, path))[2:]  # x_2.. (x_1 is fixed)
+        np.testing.assert_allclose(float(info.d_violation_mm), max(0.0, d.max() - cfg.d_max_mm), atol=1e-9)
+        # Inside the tube, or (infeasible start) no farther out than braking leaves it.
+        assert d.max() <= max(cfg.d_max_mm, braking_d) + 1e-3 * cfg.d_max_mm, lam
+        # Better than standing still for its own objective (braking was kept for every lambda).
+        assert float(cost(plan, x0, u_rl, x_ref, lam)) < float(cost(zero, x0, u_rl, x_ref, lam)) - 0.1, lam
+    # The refined action and the plan depend on lambda (both were u = 0), and the plan at lambda = 1
+    # tracks the reference better (lower reference cost) than the plan at lambda = 0.1.
+    (u1, i1, p1, xr), (u2, i2, p2, _) = out[0.1], out[1.0]
+    assert float(jnp.max(jnp.abs(u1 - u2))) > 5e-3
+    assert float(jnp.max(jnp.abs(p1 - p2))) > 1e-1
+    assert float(cost(p2, x0, u_rl, xr, 1.0)) < float(cost(p1, x0, u_rl, xr, 1.0))

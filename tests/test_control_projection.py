@@ -112,3 +112,21 @@ def test_jit_vmap_and_grad_are_finite():
     # Inside the set the projection is the identity, so its Jacobian is too.
     jac = jax.jit(jax.jacfwd(lambda x: project(x, LO, HI, KAPPA, EPS)))(jnp.array([10.0, 0.5]))
     np.testing.assert_allclose(np.asarray(jac), np.eye(2), atol=1e-12)
+
+
+def test_fused_projection_equals_the_reference_form():
+    # project_fused (edge by edge, few XLA kernels; what the solver uses) gives the same points, with
+    # and without a metric, for the true, an opened and an almost closed pinch, and the same gradient.
+    from endojax.control.projection import project_fused
+
+    fused = jax.jit(project_fused)
+    rng = np.random.default_rng(7)
+    u = jnp.asarray(_points(rng))
+    metric = jnp.asarray(rng.uniform(0.01, 10.0, u.shape))
+    for eps in (EPS, 15.7, 1e-3):
+        for m in (None, metric):
+            np.testing.assert_allclose(np.asarray(fused(u, LO, HI, KAPPA, eps, m)),
+                                       np.asarray(project(u, LO, HI, KAPPA, eps, m)), rtol=0, atol=1e-12)
+    loss = lambda f: lambda x: jnp.sum(f(x, LO, HI, KAPPA, EPS, metric[:7]) ** 2)  # noqa: E731
+    np.testing.assert_allclose(np.asarray(jax.grad(loss(project_fused))(u[:7])),
+                               np.asarray(jax.grad(loss(_project))(u[:7])), rtol=1e-10, atol=1e-12)

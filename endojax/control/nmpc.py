@@ -21,20 +21,32 @@ Solver (fixed work, so it jits, vmaps and differentiates; ``method="newton"``, t
   ``(1 / (2 rho)) sum_k (max(0, mu_k + rho g_k)^2 - mu_k^2)``, and after each round
   ``mu_k <- clip(mu_k + rho_k g_k, 0, multiplier_max)`` and ``rho_k <- min(rho_growth rho_k, rho_max)``
   where g_k > 1e-4 (per-constraint penalties);
-* in each round ``inner_iterations`` projected Gauss-Newton iterations (:func:`_run_newton`): an
-  O(H^2) closed-form Gauss-Newton model (:func:`_gauss_newton`), a projected-gradient Cauchy point
-  in the model's Gershgorin diagonal, a Newton step in the subspace left free by the control
-  constraints active there (per step: free, along one edge, fixed), and a parallel line search
-  over a few step lengths (all candidates evaluated at once, the lowest AL value kept: monotone);
+* in each round ``inner_iterations`` projected Gauss-Newton iterations (:func:`_run_newton`, one
+  flat ``lax.scan`` over all rounds): a closed-form Gauss-Newton model (:func:`_gauss_newton`, one
+  product ``J^T [W J | e]``), a projected-gradient Cauchy point in the model's Gershgorin diagonal,
+  a Newton step in the subspace left free by the control constraints active there (per step: free,
+  along one edge, fixed; one Cholesky solve), and a parallel line search over a few step lengths
+  (all candidates evaluated at once, the lowest AL value kept: monotone);
 * control constraints exact at every iterate by projection
-  (:func:`~endojax.control.projection.project`, in the diagonal metric);
+  (:func:`~endojax.control.projection.project_fused`, equal to ``project``, in the diagonal metric);
 * eps homotopy (``homotopy_rounds``): the first rounds use a control set whose pinch at v = 0 is
   opened (see :func:`_homotopy_eps`), so v_k can change sign; the later rounds use the true set;
 * multi-start (``starts``): from the intent (or the warm start), the centreline-following controls,
-  u = 0 and a retracting intent at once (vmapped); the feasible result (d_C to 1e-3 d_max) of lowest
-  cost is kept, else the least violating one. The problem is non-convex (heading, the two-sided
-  control set, the tube), and these starts reach different local minima;
+  u = 0 and a retracting intent at once (vmapped; a single start is not vmapped). Each start keeps
+  the feasible iterate of lowest cost it has seen; among the starts' final points, those iterates,
+  braking (u = 0) and the final points scaled back towards braking (t u, ``fallback_scales``) the
+  feasible one (d_C to 1e-3 d_max) of lowest cost is kept. The problem is non-convex (heading, the
+  two-sided control set, the tube), and these starts reach different local minima;
+* near the wall (no final point feasible): ``polish_iterations`` feasible-descent iterations from
+  the kept point, so that the plan still depends on lambda and the intent where braking or a
+  scaled-back point won; infeasible starts (no candidate meets d_max): the selection and polish use
+  the braking tube max(d_max, d_C of braking) instead (see :func:`_tube`, :func:`solve`);
 * warm start: :func:`shift` drops the executed u_0 and shifts controls and multipliers.
+
+Two named settings (:func:`named_config`): ``NMPCConfig.accurate()`` (the default: 4 starts x 64
+iterations, for cold solves) and ``NMPCConfig.fast()`` (1 start x 10 iterations, for consecutive
+warm-started solves along a rollout). The code is written for few XLA ops (see the projected
+Newton section below): on CPU a solve of this size costs about a kernel launch per op.
 
 ``method="fista"`` keeps the earlier first-order solver (FISTA with adaptive restart in the same
 diagonal metric, ``step_scale``/``step_growth``): cheaper iterations, but it needs hundreds of
@@ -52,7 +64,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from endojax.control import kinematic
-from endojax.control.projection import box_violation, curvature_violation, project
+from endojax.control.projection import box_violation, curvature_violation, project, project_fused
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,10 +115,14 @@ class NMPCConfig:
     scan_unroll: int = 1
     method: str = "newton"  # "newton" (projected Gauss-Newton) or "fista"
     line_search: tuple = (1.0, 0.5, 0.25, 0.1, 0.03)  # Newton step factors tried at once
+    # Final points scaled back towards braking (t u) among the selection's candidates (see solve).
+    fallback_scales: tuple = (0.7, 0.5, 0.35, 0.25, 0.17, 0.1, 0.05)
+    polish_iterations: int = 3  # feasible-descent iterations from the kept point (see solve)
     gradient_steps: tuple = (0.1, 0.01)  # shorter projected-gradient steps tried alongside
     near_rho: float = 10.0  # penalty curvature counted for inactive but near d_C terms
-    segment_window: int = 6  # centreline segments near each state searched inside an AL round (0: all)
     damping: float = 1e-4  # Levenberg term on the Gauss-Newton diagonal (relative)
+    keep_starts: int = 0  # > 0: only this many starts (the best) continue after the homotopy rounds
+    linear_solve: str = "cholesky"  # Newton system: "cholesky" or "lu" (jnp.linalg.solve)
 
     def __post_init__(self):
         def bad(field, value, need):
@@ -143,6 +159,8 @@ class NMPCConfig:
                 bad(f, getattr(self, f), "need a value > 0")
         if not 0 <= int(self.homotopy_rounds) < int(self.outer_iterations):
             bad("homotopy_rounds", self.homotopy_rounds, "need 0 <= homotopy_rounds < outer_iterations")
+        if int(self.polish_iterations) < 0:
+            bad("polish_iterations", self.polish_iterations, "need an integer >= 0")
         if int(self.homotopy_iterations) < 0:
             bad("homotopy_iterations", self.homotopy_iterations, "need an integer >= 0")
         for f in ("outer_iterations", "inner_iterations", "scan_unroll"):
@@ -155,6 +173,8 @@ class NMPCConfig:
                 bad("starts", self.starts, f"unknown start {name!r}; choose from {START_NAMES}")
         if self.method not in ("newton", "fista"):
             bad("method", self.method, "choose 'newton' or 'fista'")
+        if not all(0.0 < t < 1.0 for t in self.fallback_scales):
+            bad("fallback_scales", self.fallback_scales, "need factors in (0, 1)")
         if not self.line_search or not all(t > 0 for t in self.line_search):
             bad("line_search", self.line_search, "need positive step factors")
         if not self.step_growth >= 1.0:
@@ -162,6 +182,19 @@ class NMPCConfig:
 
     def replace(self, **changes) -> "NMPCConfig":
         return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def accurate(cls, **overrides) -> "NMPCConfig":
+        """The default solver settings: cold solves at the IPOPT comparison's quality (4 starts x 64
+        iterations; see docs/nmpc.md for the measured quality and time)."""
+        return cls(**overrides)
+
+    @classmethod
+    def fast(cls, **overrides) -> "NMPCConfig":
+        """Settings for a receding-horizon rollout, where each solve is warm-started from the shifted
+        previous one (:func:`shift`): one start and few iterations (``FAST_SETTINGS``). Cold solves
+        with it are much worse than with :meth:`accurate` (docs/nmpc.md has both measured)."""
+        return cls(**{**FAST_SETTINGS, **overrides})
 
     @property
     def u_min(self) -> np.ndarray:
@@ -174,9 +207,32 @@ class NMPCConfig:
         return np.array([self.v_max_mm_s, self.omega_max_rad_s])
 
 
+# Solver settings of NMPCConfig.fast() (the problem fields keep their defaults).
+FAST_SETTINGS = dict(starts=(), homotopy_rounds=0, outer_iterations=5, inner_iterations=2)
+
+
 def default_config(**overrides) -> NMPCConfig:
     """The default :class:`NMPCConfig`, with optional field overrides."""
     return NMPCConfig(**overrides)
+
+
+CONFIG_NAMES = ("accurate", "fast")
+
+
+def compiler_options(backend: str | None = None) -> dict:
+    """XLA options for ``jax.jit(..., compiler_options=...)`` of a solve: on CPU, no XNNPACK ("ynn")
+    fusions (its kernels for these tiny products cost more per call than XLA's own: about 15-20% of a
+    fast solve measured on the 2-core Xeon); nothing elsewhere. Optional: the same computation (up to
+    float rounding)."""
+    backend = backend or jax.default_backend()
+    return {"xla_cpu_experimental_ynn_fusion_type": ""} if backend == "cpu" else {}
+
+
+def named_config(name: str, **overrides) -> NMPCConfig:
+    """``"accurate"`` (:meth:`NMPCConfig.accurate`, the default) or ``"fast"`` (:meth:`NMPCConfig.fast`)."""
+    if name not in CONFIG_NAMES:
+        raise ValueError(f"named_config: unknown configuration {name!r}; choose from {CONFIG_NAMES}")
+    return getattr(NMPCConfig, name)(**overrides)
 
 
 class CostWeights(NamedTuple):
@@ -233,7 +289,9 @@ class Solution(NamedTuple):
     the projected-gradient step of the final AL subproblem (0 at a stationary point);
     d_violation_mm: () max over k = 2..H of max(0, d_C(x_k) - d_max); box_violation: () in
     control units; curvature_violation_rad_s: () max_k max(0, |omega_k| - kappa (|v_k| + eps));
-    start: () index of the start kept (0 intent / warm start, 1 centreline-following).
+    start: () index of the start kept (0 intent / warm start, then the ``starts`` in order; len(starts)
+    + 1 for braking, u = 0; len(starts) + 2 for a start's final point scaled back towards braking,
+    kept where it is feasible and the final points are not, see :func:`solve`).
     """
 
     u: jax.Array
@@ -315,19 +373,7 @@ class _Data(NamedTuple):
     sw: jax.Array  # (H, 5) state weights
     rw: jax.Array  # (2,) (1 - lambda) r
     r: jax.Array  # (2,) r: the metric of the projected intent
-    gram: tuple = ()  # constant Gram matrices of the Gauss-Newton model (see _gram)
-    window: kinematic.Segments | None = None  # (H - 1, W) segments near each constrained state, or None: all
-
-
-def _gram(config: NMPCConfig, mats, sw: jax.Array) -> tuple:
-    """(H, H) matrices M^T diag(2 w) M of the position and velocity rows (x, y, vx, vy) and the
-    constant heading block of the Gauss-Newton Hessian; they depend on the weights only."""
-    dtype = sw.dtype
-    pos = jnp.asarray(mats.position[1:], dtype)
-    vel = jnp.asarray(mats.velocity[1:], dtype)
-    head = jnp.asarray(mats.heading[1:], dtype)
-    out = [m.T @ (2.0 * sw[:, i : i + 1] * m) for i, m in ((0, pos), (1, pos), (2, vel), (3, vel))]
-    return tuple(out) + (head.T @ (2.0 * sw[:, 4:5] * head),)
+    dm: jax.Array  # (H - 1,) the AL's aim (1 - d_backoff) b_k, b_k the d_C bound at x_2..x_H (see _tube)
 
 
 def _predict(mats, d: _Data, u):
@@ -343,13 +389,15 @@ def _cost(d: _Data, comps, u):
 
 def _dist_residual(config: NMPCConfig, d: _Data, comps):
     """(H - 1,) g_k for x_2 .. x_H (see the module docstring); g <= 0 iff d_C <= d_max."""
-    if d.window is None:
-        d2 = kinematic.sq_distance_to_segments(comps[0][2:], comps[1][2:], d.seg)
-    else:
-        d2 = kinematic.sq_distance_to_window(comps[0][2:], comps[1][2:], d.window)
+    d2 = kinematic.sq_distance_to_segments(comps[0][2:], comps[1][2:], d.seg)
+    return _g_of_d2(d2, d.dm)
+
+
+def _G_FEASIBLE(config):
+    """g at d_C = d_max (feasible for the final check) as a float."""
     dm = config.d_max_mm * (1.0 - config.d_backoff)
     delta2 = 0.25 * dm * dm
-    return (jnp.sqrt(d2 + delta2) - float(np.sqrt(dm * dm + delta2))) / dm
+    return float((np.sqrt(config.d_max_mm**2 + delta2) - np.sqrt(dm * dm + delta2)) / dm)
 
 
 # g at d_C = d_max / 2 (with delta = d_max / 2): (sqrt(1/2) - sqrt(5/4)) / 1.
@@ -373,7 +421,7 @@ def _al_position_weights(config, mats, d: _Data, u, mu, rho):
     """
     g = _dist_residual(config, d, _predict(mats, d, u))
     near = (g >= _G_NEAR) | (mu > 0)
-    dm2 = (config.d_max_mm * (1.0 - config.d_backoff)) ** 2
+    dm2 = d.dm**2
     w_al = jnp.where(near, 0.5 * (rho + 2.0 * jnp.maximum(mu + rho * g, 0.0)) / dm2, 0.0)
     return jnp.concatenate([jnp.zeros((1,), u.dtype), w_al])  # x_1 is not constrained
 
@@ -489,17 +537,121 @@ def _run(config, mats, d: _Data, u, mu, lo, hi):
 
 
 # ----------------------------------------------------------------------------- projected Newton
+#
+# Written for few XLA ops: on XLA:CPU a solve of this size costs about 0.3-0.6 us per kernel (thunk)
+# whatever it computes, so the time is the op count. The rollout of a batch of candidates is two
+# matrix products, the Jacobian is built from a handful of elementwise products and one product
+# with a constant triangle, the Gauss-Newton model is one product J^T [W J | e], and distances to
+# the centreline are one fused table over all segments (a one-hot nearest segment, no gather).
 
 
-def _after(m: jax.Array) -> jax.Array:
-    """m @ L with L[j, a] = [j > a]: sum over the later columns, (..., H) -> (..., H).
+class _Consts(NamedTuple):
+    """Constant (numpy) matrices of the lean rollout and Jacobian for a horizon H."""
 
-    A product with the constant triangle rather than a cumulative sum: XLA:CPU lowers cumsum to a
-    reduce-window, which was most of the Gauss-Newton model's time.
+    heading_t: np.ndarray  # (H, H + 1): theta = theta_0 + omega @ heading_t
+    pv_t: np.ndarray  # (H, 2 (H + 1)): [c] @ pv_t = [position @ c, velocity @ c]
+    decay: np.ndarray  # (H + 1,)
+    drift: np.ndarray  # (H + 1,)
+    pos1: np.ndarray  # (H, H) position rows of x_1..x_H
+    vel1: np.ndarray  # (H, H) velocity rows of x_1..x_H
+    head1: np.ndarray  # (H, H) heading rows of x_1..x_H
+    later: np.ndarray  # (H, H) [j, a] = j > a
+
+
+@functools.lru_cache(maxsize=None)
+def _consts(horizon: int, dt_s: float, smoothing: float) -> _Consts:
+    m = kinematic.rollout_matrices(horizon, dt_s, smoothing)
+    idx = np.arange(horizon)
+    return _Consts(
+        heading_t=m.heading.T.copy(),
+        pv_t=np.concatenate([m.position.T, m.velocity.T], axis=1),
+        decay=m.decay,
+        drift=m.drift,
+        pos1=m.position[1:],
+        vel1=m.velocity[1:],
+        head1=m.heading[1:],
+        later=(idx[:, None] > idx[None, :]).astype(np.float64),
+    )
+
+
+def _rollout_many(k: _Consts, x0, v, w):
+    """Closed-form rollout of C control sequences v, w (C, H) -> five (C, H + 1) arrays (two products)."""
+    dtype = v.dtype
+    c = v.shape[0]
+    n = k.decay.shape[0]
+    theta = x0[4] + w @ jnp.asarray(k.heading_t, dtype)
+    cx = v * jnp.cos(theta[:, :-1])
+    cy = v * jnp.sin(theta[:, :-1])
+    pv = jnp.concatenate([cx, cy], axis=0) @ jnp.asarray(k.pv_t, dtype)  # (2C, 2 (H + 1))
+    decay, drift = jnp.asarray(k.decay, dtype), jnp.asarray(k.drift, dtype)
+    px = x0[0] + drift * x0[2] + pv[:c, :n]
+    py = x0[1] + drift * x0[3] + pv[c:, :n]
+    vx = decay * x0[2] + pv[:c, n:]
+    vy = decay * x0[3] + pv[c:, n:]
+    return px, py, vx, vy, theta
+
+
+def _segment_table(px, py, seg: kinematic.Segments):
+    """Distances from points (...,) to all segments: (d2 min (...), dx, dy to the nearest point (...))."""
+    apx = px[..., None] - seg.ax
+    apy = py[..., None] - seg.ay
+    t = jnp.clip((apx * seg.ex + apy * seg.ey) * seg.inv_len2, 0.0, 1.0)
+    dx = apx - t * seg.ex
+    dy = apy - t * seg.ey
+    d2 = dx * dx + dy * dy
+    return d2, dx, dy
+
+
+def _min_sq_distance(px, py, seg: kinematic.Segments):
+    """d_C^2 (...,) of points (...,): a running minimum over the segments, unrolled.
+
+    One fused loop kernel of the output's size: a (..., M - 1) table, then a reduction, is a large
+    array that XLA:CPU splits over threads (slow on a busy machine) and reduces in a separate kernel.
     """
-    h = m.shape[-1]
-    later = jnp.asarray(np.arange(h)[:, None] > np.arange(h)[None, :], m.dtype)
-    return m @ later
+    best = None
+    for j in range(seg.ax.shape[0]):
+        apx = px - seg.ax[j]
+        apy = py - seg.ay[j]
+        t = jnp.clip((apx * seg.ex[j] + apy * seg.ey[j]) * seg.inv_len2[j], 0.0, 1.0)
+        dx = apx - t * seg.ex[j]
+        dy = apy - t * seg.ey[j]
+        d2 = dx * dx + dy * dy
+        best = d2 if best is None else jnp.minimum(best, d2)
+    return best
+
+
+def _g_of_d2(d2, dm):
+    """g of squared distances d2 (..., H - 1) for the per-step aims dm (H - 1,) (module docstring)."""
+    delta2 = 0.25 * dm * dm
+    return (jnp.sqrt(d2 + delta2) - jnp.sqrt(dm * dm + delta2)) / dm
+
+
+def _tube(config, k, x0, seg, dtype):
+    """(H - 1,) d_C bounds b_k at x_2..x_H: ``max(d_max, d_C of braking (u = 0) at x_k)``.
+
+    The fallback bound of :func:`solve` when no candidate meets d_max (an infeasible start: the
+    tip already outside, or its velocity carrying it out): no plan may be farther out than stopping
+    would leave it at any step. Braking meets it, so a choice always exists, and the cost, hence
+    lambda and the intent, still chooses among the plans that do no worse than stopping (rather
+    than the one least violating plan, the same for every lambda). Where braking stays inside the
+    tube this is d_max. The reported ``d_violation_mm`` is always against d_max.
+    """
+    h = config.horizon
+    z = jnp.zeros((1, h), dtype)
+    comps = _rollout_many(k, x0, z, z)
+    d_brake = jnp.sqrt(_min_sq_distance(comps[0][0, 2:], comps[1][0, 2:], seg))
+    return jnp.maximum(jnp.asarray(config.d_max_mm, dtype), d_brake)
+
+
+def _al_many(config, k: _Consts, d: _Data, u, mu, rho):
+    """AL values (C,), d_C residuals g (C, H - 1) and costs J (C,) of candidates u (C, H, 2)."""
+    comps = _rollout_many(k, d.x0, u[..., 0], u[..., 1])
+    j = jnp.sum(d.rw * (u - d.u_rl) ** 2, axis=(1, 2))
+    for i in range(5):
+        j = j + jnp.sum(d.sw[:, i] * (comps[i][:, 1:] - d.x_ref[1:, i]) ** 2, axis=1)
+    g = _g_of_d2(_min_sq_distance(comps[0][:, 2:], comps[1][:, 2:], d.seg), d.dm)
+    al = j + jnp.sum((jnp.maximum(mu + rho * g, 0.0) ** 2 - mu * mu) / (2.0 * rho), axis=1)
+    return al, g, j
 
 
 def _gauss_newton(config, mats, d: _Data, u, mu, rho):
@@ -508,66 +660,56 @@ def _gauss_newton(config, mats, d: _Data, u, mu, rho):
     Controls are flattened as [v_0, omega_0, v_1, ...]. With c_j = v_j cos(theta_j), s_j = v_j
     sin(theta_j), a position or velocity row block M of the rollout has Jacobians
     d(M c)/dv = M diag(cos), d(M c)/domega = -dt M diag(s) L (and +dt M diag(c) L for the y rows),
-    L[j, a] = [j > a]. So with the constant Gram matrices G = M^T diag(2 w) M (:func:`_gram`) the
-    Hessian blocks are O(H^2) elementwise products and cumulative sums:
-
-        H_vv = cos G_x cos + sin G_y sin,   H_vw = dt (-cos G_x s + sin G_y c) L,
-        H_ww = dt^2 L^T (s G_x s + c G_y c) L    (diagonal factors written as vectors),
-
-    plus the constant heading block, 2 (1 - lambda) R on the diagonal, and for the d_C terms
-    rho grad g grad g^T where the AL term is active, and also (penalty capped at ``near_rho``) where
-    it is near (d_C >= d_max / 2): there the model expects the wall and does not propose steps that
-    run into it. ``metric``: absolute row sums of the (damped) Hessian, a diagonal majorant
-    (Gershgorin) for the projected-gradient (Cauchy) step.
+    L[j, a] = [j > a]. The rows of all five state components (weights 2 w) and of the d_C terms
+    (g_k depends on p_k only: (dg/dx_k) J_x[k] + (dg/dy_k) J_y[k]) form one Jacobian J, and the
+    model is one product ``J^T [W J | e]``: ``rho grad g grad g^T`` where the AL term is active and,
+    with the penalty capped at ``near_rho``, where it is near (d_C >= d_max / 2), so that the model
+    sees the wall before the tip reaches it; plus 2 (1 - lambda) R on the diagonal and a relative
+    Levenberg damping. ``metric``: absolute row sums of the (damped) Hessian, a diagonal majorant
+    (Gershgorin) for the projected-gradient (Cauchy) step. ``mats`` is unused (kept for the call form).
     """
+    del mats
     h, dt = config.horizon, config.dt_s
     dtype = u.dtype
+    k = _consts(h, config.dt_s, config.smoothing)
     v, w = u[:, 0], u[:, 1]
-    comps = _predict(mats, d, u)
+    comps = [a[0] for a in _rollout_many(k, d.x0, v[None], w[None])]
     cos, sin = jnp.cos(comps[4][:-1]), jnp.sin(comps[4][:-1])
     c, s = v * cos, v * sin
-    gpx, gpy, gvx, gvy, ghead = d.gram
-    err = [comps[i][1:] - d.x_ref[1:, i] for i in range(5)]
-    pos = jnp.asarray(mats.position[1:], dtype)
-    vel = jnp.asarray(mats.velocity[1:], dtype)
-    head = jnp.asarray(mats.heading[1:], dtype)
-    # Gradient of the cost: J^T (2 w err), per block M^T (2 w err) first.
-    bx = pos.T @ (2.0 * d.sw[:, 0] * err[0]) 
-    by = pos.T @ (2.0 * d.sw[:, 1] * err[1])
-    bvx = vel.T @ (2.0 * d.sw[:, 2] * err[2])
-    bvy = vel.T @ (2.0 * d.sw[:, 3] * err[3])
-    grad_v = cos * (bx + bvx) + sin * (by + bvy) + 2.0 * d.rw[0] * (v - d.u_rl[0])
-    grad_w = dt * _after(-s * (bx + bvx) + c * (by + bvy)) + head.T @ (2.0 * d.sw[:, 4] * err[4])
-    grad_w = grad_w + 2.0 * d.rw[1] * (w - d.u_rl[1])
-    # Hessian blocks.
-    gx, gy = gpx + gvx, gpy + gvy
-    hvv = cos[:, None] * gx * cos[None, :] + sin[:, None] * gy * sin[None, :]
-    hvw = dt * _after(-cos[:, None] * gx * s[None, :] + sin[:, None] * gy * c[None, :])
-    kww = s[:, None] * gx * s[None, :] + c[:, None] * gy * c[None, :]
-    hww = dt * dt * _after(_after(kww).T).T + ghead
-    # The x and y Gram matrices are sums of the position and velocity ones: one set of products.
-    # d_C terms: g_k depends on p_k only, so its gradient is (dg/dx_k) J_x[k] + (dg/dy_k) J_y[k].
-    g, pullback = jax.vjp(lambda px, py: _dist_residual(config, d, (px, py)), comps[0], comps[1])
-    ngx, ngy = pullback(jnp.ones_like(g))  # one point per g_k: the vjp of ones is every gradient
-    ngx, ngy = ngx[2:], ngy[2:]
-    m2 = jnp.asarray(mats.position[2:], dtype)
-    jg_v = m2 * (ngx[:, None] * cos[None, :] + ngy[:, None] * sin[None, :])
-    jg_w = dt * _after(m2 * (-ngx[:, None] * s[None, :] + ngy[:, None] * c[None, :]))
+    pos, vel = jnp.asarray(k.pos1, dtype), jnp.asarray(k.vel1, dtype)
+    # d/domega of the x, y, vx, vy rows: one product with the constant triangle.
+    aft = jnp.concatenate([pos * s, pos * c, vel * s, vel * c], axis=0) @ jnp.asarray(k.later, dtype)
+    jv = [pos * cos, pos * sin, vel * cos, vel * sin]
+    jw = [-dt * aft[:h], dt * aft[h : 2 * h], -dt * aft[2 * h : 3 * h], dt * aft[3 * h :]]
+    # d_C rows at x_2..x_H: gradient of g in p at the nearest point of the centreline (envelope).
+    d2, dx, dy = _segment_table(comps[0][2:], comps[1][2:], d.seg)
+    first = jnp.arange(d2.shape[-1]) == jnp.argmin(d2, axis=-1)[:, None]  # one-hot, not a gather
+    d2m = jnp.min(d2, axis=-1)
+    dm = d.dm
+    scale = 1.0 / (dm * jnp.sqrt(d2m + 0.25 * dm * dm))
+    ngx = scale * jnp.sum(jnp.where(first, dx, 0.0), axis=-1)
+    ngy = scale * jnp.sum(jnp.where(first, dy, 0.0), axis=-1)
+    g = _g_of_d2(d2m, dm)
+    jgv = ngx[:, None] * jv[0][1:] + ngy[:, None] * jv[1][1:]
+    jgw = ngx[:, None] * jw[0][1:] + ngy[:, None] * jw[1][1:]
     z = mu + rho * g
     active = z > 0
     near = active | (g >= _G_NEAR)
-    za = jnp.where(active, z, 0.0)
-    grad_v = grad_v + jg_v.T @ za
-    grad_w = grad_w + jg_w.T @ za
     wn = jnp.where(near, jnp.where(active, rho, jnp.minimum(rho, config.near_rho)), 0.0)
-    hvv = hvv + jg_v.T @ (wn[:, None] * jg_v)
-    hvw = hvw + jg_v.T @ (wn[:, None] * jg_w)
-    hww = hww + jg_w.T @ (wn[:, None] * jg_w)
-    hess = jnp.stack([jnp.stack([hvv, hvw], -1), jnp.stack([hvw.T, hww], -1)], 1).reshape(2 * h, 2 * h)
-    hess = hess + jnp.diag(jnp.broadcast_to(2.0 * d.rw, (h, 2)).reshape(-1))
-    grad = jnp.stack([grad_v, grad_w], -1).reshape(-1)
-    diag = jnp.diagonal(hess)
-    hess = hess + jnp.diag(config.damping * diag + 1e-9 * jnp.max(diag) + 1e-12)
+    zero = jnp.zeros((h, h), dtype)
+    jac_v = jnp.concatenate(jv + [zero, jgv], axis=0)  # (5H + H - 1, H)
+    jac_w = jnp.concatenate(jw + [jnp.asarray(k.head1, dtype), jgw], axis=0)
+    jac = jnp.stack([jac_v, jac_w], axis=-1).reshape(-1, 2 * h)
+    err = jnp.stack([comps[i][1:] - d.x_ref[1:, i] for i in range(5)], axis=0)  # (5, H)
+    sw2 = 2.0 * d.sw.T  # (5, H)
+    wvec = jnp.concatenate([sw2.reshape(-1), wn])
+    evec = jnp.concatenate([(sw2 * err).reshape(-1), jnp.where(active, z, 0.0)])
+    both = jac.T @ jnp.concatenate([wvec[:, None] * jac, evec[:, None]], axis=1)  # (2H, 2H + 1)
+    rdiag = jnp.broadcast_to(2.0 * d.rw, (h, 2)).reshape(-1)
+    grad = both[:, -1] + rdiag * (u - d.u_rl).reshape(-1)
+    diag = jnp.sum(wvec[:, None] * jac * jac, axis=0) + rdiag  # the diagonal, without a gather
+    eye = jnp.eye(2 * h, dtype=dtype)
+    hess = both[:, :-1] + eye * (rdiag + config.damping * diag + 1e-9 * jnp.max(diag) + 1e-12)
     metric = jnp.sum(jnp.abs(hess), axis=1).reshape(h, 2)
     return grad, hess, metric
 
@@ -577,87 +719,118 @@ def _active_projector(config, u, eps, lo, hi):
 
     Per step: the identity inside, I - n n^T on one active edge (unit normal n), 0 at a vertex.
     Edges: the v and omega box and the two curvature lines |omega| = kappa (|v| + eps); v = 0 is not
-    an edge of the union. At v = 0 on a curvature line the step is treated as a vertex.
+    an edge of the union. At v = 0 on a curvature line the step is treated as a vertex. Written edge
+    by edge on (H,) arrays (one fused kernel rather than (H, 6) stacks).
     """
     v, w = u[:, 0], u[:, 1]
     kappa = config.kappa_max_rad_mm
-    span_v = hi[0] - lo[0]
-    span_w = hi[1] - lo[1]
-    tol_v, tol_w = 1e-5 * span_v, 1e-5 * span_w
+    tol_v, tol_w = 1e-5 * (hi[0] - lo[0]), 1e-5 * (hi[1] - lo[1])
     lim = kappa * (jnp.abs(v) + eps)
     sgn = jnp.sign(v)
     one, zero = jnp.ones_like(v), jnp.zeros_like(v)
-    # (H, 6) activity and (H, 6, 2) outward normals (not normalised).
-    act = jnp.stack([v >= hi[0] - tol_v, v <= lo[0] + tol_v, w >= hi[1] - tol_w, w <= lo[1] + tol_w,
-                     w >= lim - tol_w, w <= -lim + tol_w], axis=-1)
-    nv = jnp.stack([one, -one, zero, zero, -kappa * sgn, -kappa * sgn], axis=-1)
-    nw = jnp.stack([zero, zero, one, -one, one, -one], axis=-1)
-    norm = jnp.sqrt(nv * nv + nw * nw)
-    nv, nw = nv / norm, nw / norm
-    first = jnp.arange(6) == jnp.argmax(act, axis=-1)[:, None]  # one-hot, not a gather (XLA:CPU)
-    n1v = jnp.sum(jnp.where(first, nv, 0.0), axis=-1)
-    n1w = jnp.sum(jnp.where(first, nw, 0.0), axis=-1)
+    c_norm = float(1.0 / np.sqrt(1.0 + kappa * kappa))
+    # Activity and outward unit normals of the six edges (a curvature normal is (-kappa sgn v, +-1)
+    # normalised; at v = 0 it is (0, +-1) scaled by c_norm, only its direction matters below).
+    act = [v >= hi[0] - tol_v, v <= lo[0] + tol_v, w >= hi[1] - tol_w, w <= lo[1] + tol_w,
+           w >= lim - tol_w, w <= -lim + tol_w]
+    curv_v = -kappa * sgn * c_norm
+    nv = [one, -one, zero, zero, curv_v, curv_v]
+    nw = [zero, zero, one, -one, one * c_norm, -one * c_norm]
+    # The first active edge's normal (as an argmax over the edges in order).
+    n1v, n1w, found = zero, zero, jnp.zeros_like(v, dtype=bool)
+    for i in range(6):
+        take = act[i] & ~found
+        n1v = jnp.where(take, nv[i], n1v)
+        n1w = jnp.where(take, nw[i], n1w)
+        found = found | act[i]
+    # Renormalise (the curvature normal at v = 0 is not a unit vector above).
+    norm = jnp.sqrt(n1v * n1v + n1w * n1w)
+    n1v = jnp.where(found, n1v / jnp.where(found, norm, 1.0), 0.0)
+    n1w = jnp.where(found, n1w / jnp.where(found, norm, 1.0), 0.0)
     # A vertex when two active normals point in different directions (parallel ones, like both
     # omega bounds of a zero-width box, fix one direction only); the pinch at v = 0 counts as one.
-    cross = jnp.abs(n1v[:, None] * nw - n1w[:, None] * nv)
-    vertex = jnp.any(act & (cross > 1e-6), axis=-1) | ((v == 0.0) & (act[:, 4] | act[:, 5]))
-    any_active = jnp.any(act, axis=-1)
-    n = jnp.stack([n1v, n1w], axis=-1)
-    eye = jnp.eye(2, dtype=u.dtype)
-    p_edge = eye - n[:, :, None] * n[:, None, :]
-    return jnp.where(vertex[:, None, None], 0.0 * eye, jnp.where(any_active[:, None, None], p_edge, eye))
+    vertex = (v == 0.0) & (act[4] | act[5])
+    for i in range(6):
+        cross = jnp.abs(n1v * nw[i] - n1w * nv[i])
+        vertex = vertex | (act[i] & (cross > 1e-6 * jnp.sqrt(nv[i] * nv[i] + nw[i] * nw[i])))
+    keep = jnp.where(vertex, 0.0, 1.0)
+    p_vv = keep * (1.0 - n1v * n1v)
+    p_vw = keep * (-n1v * n1w)
+    p_ww = keep * (1.0 - n1w * n1w)
+    return jnp.stack([jnp.stack([p_vv, p_vw], -1), jnp.stack([p_vw, p_ww], -1)], -2)
 
 
-def _newton_step(config, mats, d: _Data, u, mu, rho, eps, lo, hi):
-    """One projected Gauss-Newton iteration (see :func:`_run_newton`); returns (u_next, metric)."""
+def _newton_step(config, k: _Consts, d: _Data, u, mu, rho, eps, lo, hi, g_limit=None):
+    """One projected Gauss-Newton iteration (see :func:`_run_newton`).
+
+    ``g_limit`` (H - 1,): the polish of :func:`solve`; the candidates with some g_k above it (other
+    than the current point) are rejected and the kept one is the candidate of lowest cost J among
+    the rest (monotone feasible descent from a feasible point).
+
+    Returns (u_next, g_next (H - 1,) d_C residuals and j_next () cost at u_next, stat ()): ``stat`` is
+    the D-norm of the projected-gradient (Cauchy) step at u, 0 at a stationary point of the AL
+    subproblem.
+    """
     dtype = u.dtype
     h = config.horizon
     kappa = config.kappa_max_rad_mm
     ts = jnp.asarray(config.line_search, dtype)
     gs = jnp.asarray(config.gradient_steps, dtype)
-    grad, hess, metric = _gauss_newton(config, mats, d, u, mu, rho)
+    grad, hess, metric = _gauss_newton(config, None, d, u, mu, rho)
     g2 = grad.reshape(h, 2)
-    u_c = project(u - g2 / metric, lo, hi, kappa, eps, metric)
+    u_c = project_fused(u - g2 / metric, lo, hi, kappa, eps, metric)
     s_c = (u_c - u).reshape(-1)
+    stat = jnp.sqrt(jnp.sum(metric * (u_c - u) ** 2))
     proj = _active_projector(config, u_c, eps, lo, hi)  # (H, 2, 2)
-    g_c = (grad + hess @ s_c).reshape(h, 2)
-    # P H P + (I - P) with the block-diagonal P, block by block (2 x 2 blocks).
-    php = jnp.einsum("kab,kbmc,mdc->kamd", proj, hess.reshape(h, 2, h, 2), proj)
-    comp = jnp.eye(2, dtype=dtype) - proj  # (H, 2, 2)
-    a = (php + jnp.einsum("kab,km->kamb", comp, jnp.eye(h, dtype=dtype))).reshape(2 * h, 2 * h)
-    rhs = -jnp.einsum("kab,kb->ka", proj, g_c).reshape(-1)
-    step = jnp.linalg.solve(a, rhs).reshape(h, 2)
-    # Newton candidates from the Cauchy point, and shorter projected-gradient steps (safeguard).
-    c_newton = project(u_c[None] + ts[:, None, None] * step[None], lo, hi, kappa, eps, metric[None])
-    c_grad = project(u[None] - gs[:, None, None] * g2[None] / metric[None], lo, hi, kappa, eps, metric[None])
-    cands = jnp.concatenate([u[None], u_c[None], c_newton, c_grad], axis=0)
-    vals = jax.vmap(lambda uu: _al(config, mats, d, uu, mu, rho))(cands)
+    g_c = grad + hess @ s_c
+    # P H P + (I - P) with P block-diagonal (2 x 2 blocks), as dense products (no slower on XLA:CPU
+    # than the elementwise block form, and cheaper than a block einsum); symmetric positive definite
+    # (H is damped), so a Cholesky solve.
+    p_big = jnp.einsum("kab,km->kamb", proj, jnp.eye(h, dtype=dtype)).reshape(2 * h, 2 * h)
+    a = p_big @ hess @ p_big + (jnp.eye(2 * h, dtype=dtype) - p_big)
+    rhs = -(p_big @ g_c)
+    if config.linear_solve == "cholesky":
+        step = jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(a), True), rhs).reshape(h, 2)
+    else:
+        step = jnp.linalg.solve(a, rhs).reshape(h, 2)
+    # Newton candidates from the Cauchy point and shorter projected-gradient steps (a safeguard where
+    # the model is poor), projected at once; with the current point and the Cauchy point all are
+    # evaluated at once and the lowest AL value kept: monotone descent.
+    raw = [u_c[None] + ts[:, None, None] * step[None], u[None] - gs[:, None, None] * g2[None] / metric[None]]
+    if g_limit is not None:
+        # Polish: also the Newton and gradient steps in omega alone (v kept: e.g. turning in place
+        # at the pinch, which moves no position) and in v alone.
+        for m in (jnp.asarray([0.0, 1.0], dtype), jnp.asarray([1.0, 0.0], dtype)):
+            raw += [u[None] + ts[:, None, None] * (m * step)[None], u[None] - gs[:, None, None] * (m * g2 / metric)[None]]
+    raw = jnp.concatenate(raw, axis=0)
+    cands = jnp.concatenate([u[None], u_c[None], project_fused(raw, lo, hi, kappa, eps, metric[None])], axis=0)
+    vals, gvals, jvals = _al_many(config, k, d, cands, mu, rho)
+    if g_limit is not None:
+        ok = jnp.all(gvals <= g_limit, axis=1) | (jnp.arange(cands.shape[0]) == 0)
+        vals = jnp.where(ok, jvals, jnp.inf)
     vals = jnp.where(jnp.isfinite(vals), vals, jnp.inf)
     best = jnp.arange(cands.shape[0]) == jnp.argmin(vals)
-    return jnp.sum(jnp.where(best[:, None, None], cands, 0.0), axis=0), metric
+    u_next = jnp.sum(jnp.where(best[:, None, None], cands, 0.0), axis=0)
+    g_next = jnp.sum(jnp.where(best[:, None], gvals, 0.0), axis=0)
+    j_next = jnp.sum(jnp.where(best, jvals, 0.0))
+    return u_next, g_next, j_next, stat
 
 
-def _with_window(config, mats, d: _Data, u) -> _Data:
-    """d with a window of ``segment_window`` segments around the nearest one of each x_2..x_H at u.
-
-    The full nearest-segment search (O(H M)) runs once per AL round; the iterations inside the round
-    measure d_C to the window only (O(H W)). A distance to fewer segments is never smaller, so the
-    window errs on the safe side; the final check of a solution uses all segments.
-    """
-    n_seg = d.seg.ax.shape[0]
-    wlen = int(config.segment_window)
-    if wlen <= 0 or wlen >= n_seg:
-        return d
-    comps = _predict(mats, d, u)
-    j = kinematic.nearest_segment(comps[0][2:], comps[1][2:], d.seg)  # (H - 1,)
-    start = jnp.clip(j - (wlen - 1) // 2, 0, n_seg - wlen)
-    idx = jax.lax.stop_gradient(start[:, None] + jnp.arange(wlen))
-    # Gathered once per round: the evaluations inside it then touch (H - 1, W) arrays only.
-    return d._replace(window=kinematic.Segments(*(jnp.take(a, idx) for a in d.seg)))
+def _schedule(config: NMPCConfig):
+    """Per-iteration (eps (T,), round_end (T,) bool) of the flattened AL rounds."""
+    n_h = config.homotopy_rounds
+    eps, end = [], []
+    for r in range(config.outer_iterations):
+        n = config.inner_iterations
+        if r < n_h and config.homotopy_iterations:
+            n = config.homotopy_iterations
+        eps += [_homotopy_eps(config, r)] * n
+        end += [False] * (n - 1) + [True]
+    return np.asarray(eps), np.asarray(end)
 
 
-def _run_newton(config, mats, d: _Data, u, mu, lo, hi):
-    """AL rounds of projected Gauss-Newton iterations from one start (nested ``lax.scan``).
+def _run_newton(config, k: _Consts, d: _Data, u, mu, lo, hi, phase="all", carry=None):
+    """AL rounds of projected Gauss-Newton iterations from one start (flat ``lax.scan`` loops).
 
     One iteration (:func:`_newton_step`), with the Gauss-Newton model (g, H) of the AL function at u
     (:func:`_gauss_newton`):
@@ -667,51 +840,64 @@ def _run_newton(config, mats, d: _Data, u, mu, lo, hi):
        the D-norm;
     2. the constraints active at u_c fix a subspace (per step: free, along one edge, or fixed, a
        block-diagonal projector P); the Newton step of the model in that subspace,
-       ``(P H P + I - P) s = -P grad m(u_c)`` (one dense 2H x 2H solve);
+       ``(P H P + I - P) s = -P grad m(u_c)`` (one Cholesky solve);
     3. candidates u, u_c, ``P_D(u_c + t s)`` for the ``line_search`` factors t and
-       ``P_D(u - t g / D)`` for the ``gradient_steps`` factors (a safeguard where the model is
-       poor, e.g. at a wall it does not see yet) are all evaluated at once (no sequential
-       backtracking) and the one of lowest AL value is kept: monotone descent.
+       ``P_D(u - t g / D)`` for the ``gradient_steps`` factors are all evaluated at once (no
+       sequential backtracking) and the one of lowest AL value is kept: monotone descent.
 
-    Each round first projects u onto its (homotopy) control set and fixes a window of
-    ``segment_window`` centreline segments around each state for d_C (:func:`_with_window`).
+    The rounds are one scan over all iterations; the last iteration of each round updates the
+    multipliers and penalties from the d_C residuals of the kept candidate. The homotopy rounds (whose
+    control set shrinks from round to round) are a scan of their own that first projects the current
+    point onto the round's set (in the R-norm); the later rounds keep the true set.
 
-    Returns (u, mu_next, mu_last, rho_last, metric_last) like :func:`_run`.
+    Also kept: the feasible iterate (d_C <= d_max everywhere, true control set) of lowest cost seen,
+    the start included, so that a start that was feasible is not lost when the AL later stalls outside
+    the tube.
+
+    Returns (u, mu, stat, u_feasible): the controls, the updated multipliers, the stationarity measure
+    of the last iteration (see :func:`_newton_step`) and that feasible iterate (the start if none).
+    ``phase="open"`` runs the homotopy rounds only and returns the loop state, which
+    ``phase="main", carry=...`` continues (for pruning starts in between, see ``keep_starts``).
     """
-    dtype = u.dtype
-    h = config.horizon
+    dtype = d.x0.dtype
+    eps_s, end_s = _schedule(config)
+    n_open = sum(config.homotopy_iterations or config.inner_iterations for _ in range(config.homotopy_rounds))
     kappa = config.kappa_max_rad_mm
-    eps_schedule = [_homotopy_eps(config, r) for r in range(config.outer_iterations)]
-    def round_(carry, eps, n_inner):
-        u, mu, rho = carry
-        u = project(u, lo, hi, kappa, eps, d.r)  # the set of this round (the homotopy changes it)
-        dw = _with_window(config, mats, d, u)
 
-        def body(u, _):
-            u, _ = _newton_step(config, mats, dw, u, mu, rho, eps, lo, hi)
-            return u, None
+    g_ok = _G_FEASIBLE(config)
 
-        u, _ = jax.lax.scan(body, u, None, length=n_inner, unroll=config.scan_unroll)
-        g = _dist_residual(config, d, _predict(mats, d, u))
-        mu_next = jnp.clip(mu + rho * g, 0.0, config.multiplier_max)
-        rho_next = jnp.where(g > 1e-4, jnp.minimum(rho * config.rho_growth, config.rho_max), rho)
-        return (u, mu_next, rho_next), (mu, rho)
+    def keep(u, g, j, u_keep, j_keep, eps):
+        # The feasible point of lowest cost seen (d_C <= d_max, and in the true control set).
+        ok = (jnp.max(g) <= g_ok) & (eps == config.eps_mm_s) & (j < j_keep)
+        return jnp.where(ok, u, u_keep), jnp.where(ok, j, j_keep)
 
-    rho = jnp.full(mu.shape, config.rho_init, dtype)
-    carry = (u, mu, rho)
-    n_h = config.homotopy_rounds
-    if n_h > 0 and config.homotopy_iterations not in (0, config.inner_iterations):
-        # Opened rounds of their own length: a second scan (and a second copy of the body to compile).
-        carry, _ = jax.lax.scan(functools.partial(round_, n_inner=config.homotopy_iterations), carry,
-                                jnp.asarray(eps_schedule[:n_h], dtype))
-        eps_schedule = eps_schedule[n_h:]
-    carry, (mus, rhos) = jax.lax.scan(functools.partial(round_, n_inner=config.inner_iterations), carry,
-                                      jnp.asarray(eps_schedule, dtype))
-    u, mu = carry[0], carry[1]
-    mu_last, rho_last = mus[-1], rhos[-1]
-    # Metric of the last subproblem at the solution (for the stationarity diagnostic).
-    _, _, metric = _gauss_newton(config, mats, d, u, mu_last, rho_last)
-    return u, mu, mu_last, rho_last, metric
+    def body(carry, xs, opened):
+        u, mu, rho, _, u_keep, j_keep = carry
+        eps, end = xs
+        if opened:
+            u = project_fused(u, lo, hi, kappa, eps, d.r)
+        u, g, j, stat = _newton_step(config, k, d, u, mu, rho, eps, lo, hi)
+        u_keep, j_keep = keep(u, g, j, u_keep, j_keep, eps)
+        mu_up = jnp.clip(mu + rho * g, 0.0, config.multiplier_max)
+        # Stiffen only the constraints still violated (by more than 1e-4 in g units, ~1e-4 d_max).
+        rho_up = jnp.where(g > 1e-4, jnp.minimum(rho * config.rho_growth, config.rho_max), rho)
+        return (u, jnp.where(end, mu_up, mu), jnp.where(end, rho_up, rho), stat, u_keep, j_keep), None
+
+    xs = (jnp.asarray(eps_s, dtype), jnp.asarray(end_s))
+    if phase in ("all", "open"):
+        rho = jnp.full(mu.shape, config.rho_init, dtype)
+        _, g0, j0 = _al_many(config, k, d, u[None], mu, rho)
+        u_keep, j_keep = keep(u, g0[0], j0[0], u, jnp.asarray(jnp.inf, dtype), jnp.asarray(config.eps_mm_s, dtype))
+        carry = (u, mu, rho, jnp.zeros((), dtype), u_keep, j_keep)
+        if n_open:
+            carry, _ = jax.lax.scan(functools.partial(body, opened=True), carry,
+                                    jax.tree.map(lambda a: a[:n_open], xs), unroll=config.scan_unroll)
+            carry = (project_fused(carry[0], lo, hi, kappa, config.eps_mm_s, d.r),) + carry[1:]
+        if phase == "open":
+            return carry
+    carry, _ = jax.lax.scan(functools.partial(body, opened=False), carry, jax.tree.map(lambda a: a[n_open:], xs),
+                            unroll=config.scan_unroll)
+    return carry[0], carry[1], carry[3], carry[4]
 
 
 def solve(
@@ -750,16 +936,20 @@ def solve(
     lo = jnp.asarray(config.u_min, dtype)
     hi = jnp.asarray(config.u_max, dtype)
     kappa, eps = config.kappa_max_rad_mm, config.eps_mm_s
+    k = _consts(h, config.dt_s, config.smoothing)
+    seg = kinematic.polyline_segments(path_xy)
+    bound = _tube(config, k, x0, seg, dtype)  # d_max, or braking's d_C where braking leaves the tube
+    # The AL aims inside d_max at every step (the tube bound only enters the selection, see below).
     d = _Data(
         x0=x0,
         u_rl=u_rl,
         x_ref=x_ref,
-        seg=kinematic.polyline_segments(path_xy),
+        seg=seg,
         sw=_state_weights(config, w),
         rw=(1.0 - w.lambda_mpc) * w.r,
         r=w.r,
+        dm=jnp.full((h - 1,), (1.0 - config.d_backoff) * config.d_max_mm, dtype),
     )
-    d = d._replace(gram=_gram(config, mats, d.sw))
     r_metric = jnp.broadcast_to(w.r, (h, 2))
 
     warm = cold_start(config, dtype) if warm is None else warm
@@ -768,11 +958,110 @@ def solve(
     starts = [u_first]
     for name in config.starts:
         starts.append(_extra_start(config, name, x0, u_rl, x_ref))
-    u0 = project(jnp.stack(starts), lo, hi, kappa, eps, r_metric)
+    u0 = project_fused(jnp.stack(starts), lo, hi, kappa, eps, r_metric)
     mu0 = jnp.broadcast_to(mu0, (len(starts), h - 1))
 
-    runner = _run_newton if config.method == "newton" else _run
-    run = jax.vmap(lambda uu, mm: runner(config, mats, d, uu, mm, lo, hi))
+    if config.method == "fista":
+        return _solve_fista(config, mats, d, u0, mu0, lo, hi)
+    n_keep = int(config.keep_starts)
+    start_ids = jnp.arange(len(starts))
+    if len(starts) == 1:  # no vmap over a single start
+        out = [a[None] for a in _run_newton(config, k, d, u0[0], mu0[0], lo, hi)]
+    elif 0 < n_keep < len(starts) and config.homotopy_rounds > 0:
+        # All starts through the homotopy rounds, then only the n_keep best of them (feasible and
+        # cheapest first, else least violating) through the remaining rounds.
+        opened = jax.vmap(lambda uu, mm: _run_newton(config, k, d, uu, mm, lo, hi, phase="open"))(u0, mu0)
+        _, g_o, j_o = jax.vmap(lambda uu, mm, rr: _al_many(config, k, d, uu[None], mm, rr))(opened[0], opened[1],
+                                                                                        opened[2])
+        viol = jnp.max(g_o[:, 0], axis=-1)
+        feas = viol <= _G_FEASIBLE(config)
+        key = jnp.where(jnp.any(feas), jnp.where(feas, j_o[:, 0], jnp.inf), viol)
+        sel = jnp.argsort(key)[:n_keep]
+        kept = jax.tree.map(lambda a: jnp.take(a, sel, axis=0), opened)
+        out = jax.vmap(lambda c: _run_newton(config, k, d, None, None, lo, hi, phase="main", carry=c))(kept)
+        start_ids = sel
+        starts = [None] * n_keep
+    else:
+        out = jax.vmap(lambda uu, mm: _run_newton(config, k, d, uu, mm, lo, hi))(u0, mu0)
+    # Each start's final point and the feasible iterate it kept, braking (u = 0: admissible, and
+    # inside the tube by its construction) and each final point scaled back towards braking,
+    # t u for the fallback_scales t (admissible: the control set is star-shaped about u = 0). The
+    # scaled points matter where the AL ends outside the tube (few rounds, a tip near the wall):
+    # braking alone would then win for every lambda and intent, the scaled points still depend on
+    # them. The selection below checks them all.
+    n_s = len(starts)
+    scales = jnp.asarray(config.fallback_scales, dtype)
+    n_t = len(config.fallback_scales)
+    scaled = (scales[:, None, None, None] * out[0][None]).reshape(n_t * n_s, h, 2)
+    u_all = jnp.concatenate([out[0], out[3], jnp.zeros((1, h, 2), dtype), scaled], axis=0)
+    mu_all = jnp.concatenate([out[1], out[1], out[1][:1]] + [out[1]] * n_t, axis=0)
+    stat_all = jnp.concatenate([out[2], out[2], out[2][:1]] + [out[2]] * n_t, axis=0)
+
+    # Cost and d_C violation (all segments) of every start's result: one batched rollout.
+    comps = _rollout_many(k, x0, u_all[..., 0], u_all[..., 1])
+    j_all = jnp.sum(d.rw * (u_all - u_rl) ** 2, axis=(1, 2))
+    for i in range(5):
+        j_all = j_all + jnp.sum(d.sw[:, i] * (comps[i][:, 1:] - x_ref[1:, i]) ** 2, axis=1)
+    d2 = _min_sq_distance(comps[0][:, 2:], comps[1][:, 2:], d.seg)
+    dist = jnp.sqrt(d2)
+    viol_all = jnp.max(jnp.maximum(dist - config.d_max_mm, 0.0), axis=1)  # reported: against d_max
+    viol_tube = jnp.max(jnp.maximum(dist - bound, 0.0), axis=1)  # = viol_all wherever braking is inside
+    # Keep the feasible candidate (d_C <= d_max, to 1e-3 d_max) of lowest cost; if there is none
+    # (an infeasible start: braking leaves the tube and no candidate stays in it), the candidate of
+    # lowest cost among those no farther out than braking at any step (braking is one of them).
+    feasible_d = viol_all <= 1e-3 * config.d_max_mm
+    in_d = jnp.any(feasible_d)
+    feasible = jnp.where(in_d, feasible_d, viol_tube <= 1e-3 * config.d_max_mm)
+    key = jnp.where(jnp.any(feasible), jnp.where(feasible, j_all, jnp.inf), viol_tube)
+    best = jnp.argmin(key)
+    onehot = jnp.arange(u_all.shape[0]) == best
+    pick = lambda a: jnp.sum(jnp.where(onehot.reshape((-1,) + (1,) * (a.ndim - 1)), a, 0), axis=0)  # noqa: E731
+    u = pick(u_all)
+    x = jnp.stack([pick(c) for c in comps], axis=-1)
+    cost, viol = pick(j_all), pick(viol_all)
+    if config.polish_iterations:
+        # Feasible polish, only where no start's final point was kept (the AL ended outside the tube
+        # or above a feasible iterate, and a kept iterate, braking or a scaled-back point won): from
+        # that point, projected Gauss-Newton steps of the AL model that keep only candidates inside
+        # the bound the selection used (d_max, else braking's tube), by cost J: monotone feasible
+        # descent towards this lambda's feasible optimum. Without it braking, where it wins, is the
+        # same for every lambda and intent.
+        mu_p = pick(mu_all)
+        rho_p = jnp.full((h - 1,), config.rho_init, dtype)
+        limit = jnp.where(in_d, jnp.asarray(config.d_max_mm, dtype), bound)
+        g_lim = _g_of_d2(limit * limit, d.dm)
+
+        def polish(uu, _):
+            return _newton_step(config, k, d, uu, mu_p, rho_p, eps, lo, hi, g_limit=g_lim)[0], None
+
+        def polished(uu):
+            uu, _ = jax.lax.scan(polish, uu, None, length=int(config.polish_iterations))
+            comps_p = _rollout_many(k, x0, uu[None, :, 0], uu[None, :, 1])
+            xx = jnp.stack([c[0] for c in comps_p], axis=-1)
+            jj = jnp.sum(d.rw * (uu - u_rl) ** 2) + jnp.sum(d.sw * (xx[1:] - x_ref[1:]) ** 2)
+            dist_p = jnp.sqrt(_min_sq_distance(xx[2:, 0], xx[2:, 1], d.seg))
+            return uu, xx, jj, jnp.max(jnp.maximum(dist_p - config.d_max_mm, 0.0))
+
+        u, x, cost, viol = jax.lax.cond(best >= n_s, polished, lambda uu: (uu, x, cost, viol), u)
+    return Solution(
+        u=u,
+        x=x,
+        cost=cost,
+        multipliers=pick(mu_all),
+        grad_norm=pick(stat_all),
+        d_violation_mm=viol,
+        box_violation=jnp.max(box_violation(u, lo, hi)),
+        curvature_violation_rad_s=jnp.max(curvature_violation(u, kappa, eps)),
+        start=jnp.where(best == 2 * n_s, 1 + len(config.starts),
+                        jnp.where(best > 2 * n_s, 2 + len(config.starts), jnp.take(start_ids, best % n_s))),
+    )
+
+
+def _solve_fista(config, mats, d: _Data, u0, mu0, lo, hi) -> Solution:
+    """The ``method="fista"`` path of :func:`solve` (the earlier first-order solver)."""
+    kappa, eps = config.kappa_max_rad_mm, config.eps_mm_s
+    x0 = d.x0
+    run = jax.vmap(lambda uu, mm: _run(config, mats, d, uu, mm, lo, hi))
     u_all, mu_all, last_mu, last_rho, metric = run(u0, mu0)
 
     def evaluate(uu):
@@ -781,14 +1070,12 @@ def solve(
         return _cost(d, comps, uu), jnp.max(jnp.maximum(dist - config.d_max_mm, 0.0))
 
     j_all, viol_all = jax.vmap(evaluate)(u_all)
-    # Keep the feasible start (to 1e-3 d_max) of lower cost, else the least violating one.
     feasible = viol_all <= 1e-3 * config.d_max_mm
     key = jnp.where(jnp.any(feasible), jnp.where(feasible, j_all, jnp.inf), viol_all)
     best = jnp.argmin(key)
     pick = lambda a: a[best]  # noqa: E731
     u, mu = pick(u_all), pick(mu_all)
     last_mu, last_rho, metric = pick(last_mu), pick(last_rho), pick(metric)
-
     x = kinematic.rollout_closed_form(x0, u, mats)
     # Stationarity of the final AL subproblem in its metric (unit step).
     grad = jax.grad(lambda uu: _al(config, mats, d, uu, last_mu, last_rho))(u)
@@ -816,6 +1103,10 @@ def solve_batch(config, x0, u_rl, x_ref, path_xy, warm=None, weights=None) -> So
 __all__ = [
     "NMPCConfig",
     "default_config",
+    "named_config",
+    "compiler_options",
+    "CONFIG_NAMES",
+    "FAST_SETTINGS",
     "CostWeights",
     "cost_weights",
     "WarmStart",

@@ -133,3 +133,65 @@ def box_violation(u: jax.Array, lo, hi) -> jax.Array:
 def curvature_violation(u: jax.Array, kappa, eps) -> jax.Array:
     """(...) max(0, |omega| - kappa (|v| + eps)) in rad/s for u (..., 2)."""
     return jnp.maximum(jnp.abs(u[..., 1]) - kappa * (jnp.abs(u[..., 0]) + eps), 0.0)
+
+
+def _half_unrolled(v, w, v_hi, w_lo, w_hi, kappa, eps):
+    """:func:`_project_half` written edge by edge on arrays of one shape: (pv, pw, squared distance).
+
+    The same vertices, edges and nearest-edge rule (first minimum on ties), but every step is an
+    elementwise operation of the inputs' shape, so XLA fuses the whole projection into one or two
+    kernels instead of a stack of (..., 6) arrays (far fewer kernels on CPU, where a small solve
+    costs about a kernel launch per op).
+    """
+    k_safe = jnp.maximum(kappa, _TINY)
+    v_lo_break = jnp.clip(-w_lo / k_safe - eps, 0.0, v_hi)
+    v_hi_break = jnp.clip(w_hi / k_safe - eps, 0.0, v_hi)
+    zero = jnp.zeros_like(v)
+    vs = [zero, v_lo_break, v_hi, v_hi, v_hi_break, zero]
+    ws = [jnp.maximum(w_lo, -kappa * (a + eps)) for a in vs[:3]] + [jnp.minimum(w_hi, kappa * (a + eps)) for a in vs[3:]]
+    best_v = best_w = best_d = None
+    for i in range(6):
+        ev = vs[(i + 1) % 6] - vs[i]
+        ew = ws[(i + 1) % 6] - ws[i]
+        t = jnp.clip(((v - vs[i]) * ev + (w - ws[i]) * ew) / jnp.maximum(ev * ev + ew * ew, _TINY), 0.0, 1.0)
+        cv = vs[i] + t * ev
+        cw = ws[i] + t * ew
+        d2 = (cv - v) ** 2 + (cw - w) ** 2
+        if best_d is None:
+            best_v, best_w, best_d = cv, cw, d2
+        else:
+            better = d2 < best_d
+            best_v = jnp.where(better, cv, best_v)
+            best_w = jnp.where(better, cw, best_w)
+            best_d = jnp.where(better, d2, best_d)
+    inside = (
+        (v >= 0.0)
+        & (v <= v_hi)
+        & (w >= jnp.maximum(w_lo, -kappa * (v + eps)))
+        & (w <= jnp.minimum(w_hi, kappa * (v + eps)))
+    )
+    return jnp.where(inside, v, best_v), jnp.where(inside, w, best_w), jnp.where(inside, 0.0, best_d)
+
+
+def project_fused(u: jax.Array, lo, hi, kappa, eps, metric: jax.Array | None = None) -> jax.Array:
+    """:func:`project` with the same result, written for few XLA kernels (see :func:`_half_unrolled`).
+
+    Same arguments; ``lo``, ``hi`` are (2,) and ``kappa``, ``eps`` Python or 0-d scalars here.
+    """
+    lo = jnp.asarray(lo, u.dtype)
+    hi = jnp.asarray(hi, u.dtype)
+    v, w = u[..., 0], u[..., 1]
+    if metric is None:
+        sv = sw = jnp.ones_like(v)
+    else:
+        s = jnp.sqrt(metric)
+        sv, sw = jnp.broadcast_to(s[..., 0], v.shape), jnp.broadcast_to(s[..., 1], v.shape)
+    v, w = v * sv, w * sw
+    k, e = kappa * sw / sv, eps * sv
+    w_lo, w_hi = lo[1] * sw, hi[1] * sw
+    pv_pos, pw_pos, d_pos = _half_unrolled(v, w, hi[0] * sv, w_lo, w_hi, k, e)
+    pv_neg, pw_neg, d_neg = _half_unrolled(-v, w, -lo[0] * sv, w_lo, w_hi, k, e)
+    take_pos = d_pos <= d_neg
+    pv = jnp.where(take_pos, pv_pos, -pv_neg) / sv
+    pw = jnp.where(take_pos, pw_pos, pw_neg) / sw
+    return jnp.clip(jnp.stack([pv, pw], -1), lo, hi)
