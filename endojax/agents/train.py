@@ -1048,11 +1048,17 @@ def train(
         if log_fn is not None:
             log_fn(rec)
 
+    from tqdm.auto import tqdm
+
     def run_eval(state, wall):
         per_ep = jax.device_get(trainer.evaluate(state.agent.params, state.obs_norm, config.eval_seed))
         rec = {"kind": "eval", "env_steps": int(state.env_steps), "wall_clock_s": wall,
                **summarize_episodes(per_ep)}
         log(rec)
+        if progress and jax.process_index() == 0:  # in the log too, so that a killed run leaves its curve
+            tqdm.write(f"eval at {rec['env_steps']} env steps, {wall:.0f} s: success "
+                       f"{rec.get('success_rate', float('nan')):.2f}, return {rec.get('return_mean', float('nan')):.3f}, "
+                       f"path ratio {rec.get('path_ratio_mean', float('nan')):.3f} ({config.eval_episodes} episodes)")
         return rec
 
     def save(state, wall):
@@ -1060,8 +1066,6 @@ def train(
             ckpt.save_checkpoint(run_dir, state, config=config, env_info=env_info,
                                  include_replay=config.checkpoint_replay,
                                  keep=config.keep_checkpoints, wall_clock_s=wall)
-
-    from tqdm.auto import tqdm
 
     per_chunk = config.env_steps_per_chunk
     start_steps = int(state.env_steps)
@@ -1081,8 +1085,11 @@ def train(
             recent.append((float(m["episodes"]), float(m.get("success_sum", 0.0))))
             eps = sum(e for e, _ in recent)
             succ = sum(s for _, s in recent) / eps if eps else float("nan")
+            # success: of the (exploring) training episodes of the last 10 chunks; eval: the last evaluation's.
             bar.set_postfix(steps_s=f"{rec['env_steps_per_s']:.0f}", success=f"{succ:.2f}",
-                            ret=f"{rec.get('episode_return', float('nan')):.2f}", refresh=False)
+                            ret=f"{rec.get('episode_return', float('nan')):.2f}",
+                            eval=f"{last_eval['success_rate']:.2f}" if last_eval and "success_rate" in last_eval else "-",
+                            refresh=False)
             bar.update(rec["env_steps"] - bar.n)
             chunk_index = rec["env_steps"] // per_chunk
             if config.eval_every_chunks > 0 and chunk_index % config.eval_every_chunks == 0:
