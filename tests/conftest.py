@@ -5,7 +5,8 @@ builds the same program again (a new `jax.jit` of an equal function, e.g. the sa
 in test_contact.py and test_physics.py, or one evaluation rollout in several experiment scripts)
 would compile it again. A compilation cache local to this session removes those repeats and
 nothing else: it starts empty, so nothing is reused from earlier runs, and it is deleted at the
-end. Subprocesses get the same folder (tests/test_agents_sharding.py).
+end. Subprocesses get the same folder (tests/test_agents_sharding.py). Under pytest-xdist (the
+suite runs in two workers: pyproject.toml) each worker has its own cache.
 """
 
 import copy
@@ -32,6 +33,19 @@ def pytest_unconfigure(config):
         jax.config.update("jax_compilation_cache_dir", None)
         shutil.rmtree(_SESSION_CACHE, ignore_errors=True)
         _SESSION_CACHE = None
+
+
+# Tests that share the session's QuickExperiments (one env, one compiled evaluator per rollout
+# program) run in one pytest-xdist worker; every other file is a unit of its own, so that its
+# module-scoped fixtures (an env, a trained policy) are built once.
+_SHARED_GROUPS = {"test_evaluation.py": "quick_experiments", "test_experiments_quick.py": "quick_experiments"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            name = item.path.name
+            item.add_marker(pytest.mark.xdist_group(_SHARED_GROUPS.get(name, name)))
 
 
 class QuickExperiments:
