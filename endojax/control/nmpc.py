@@ -208,7 +208,10 @@ class NMPCConfig:
 
 
 # Solver settings of NMPCConfig.fast() (the problem fields keep their defaults).
-FAST_SETTINGS = dict(starts=(), homotopy_rounds=0, outer_iterations=5, inner_iterations=2)
+# polish_iterations=1: the feasible polish costs ~0.2 ms per iteration of a batch-1 fast solve on the
+# 2-core Xeon (under vmap both lax.cond branches run); one keeps a cold fast solve near the wall from
+# braking at lambda = 1 (docs/nmpc.md).
+FAST_SETTINGS = dict(starts=(), homotopy_rounds=0, outer_iterations=5, inner_iterations=2, polish_iterations=1)
 
 
 def default_config(**overrides) -> NMPCConfig:
