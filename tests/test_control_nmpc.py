@@ -278,7 +278,11 @@ def test_warm_start_lowers_the_cost_at_fixed_iterations():
 
 
 def test_gradients_of_u0_match_finite_differences():
-    cfg = SMALL.replace(outer_iterations=3, inner_iterations=2, homotopy_rounds=1)
+    # The differentiable core (homotopy, augmented-Lagrangian Newton iterations, line search) from one
+    # start: the candidate selection after it (extra starts, fallbacks, polish) is piecewise constant
+    # in the inputs, and reverse mode through all of it took this test from 68 s to 110 s on the 2-core CPU.
+    cfg = SMALL.replace(outer_iterations=3, inner_iterations=2, homotopy_rounds=1, starts=("reference",),
+                        fallback_scales=(), polish_iterations=0)
     path = jnp.stack([jnp.linspace(0.0, 40.0, 11), 2.0 * jnp.sin(jnp.linspace(0.0, 2.0, 11))], -1)
     x0 = jnp.array([1.0, 0.4, 8.0, 1.0, 0.15])
     u_rl = jnp.array([18.0, 1.1])
