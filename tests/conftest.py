@@ -46,6 +46,9 @@ def pytest_collection_modifyitems(config, items):
         if item.get_closest_marker("xdist_group") is None:
             name = item.path.name
             item.add_marker(pytest.mark.xdist_group(_SHARED_GROUPS.get(name, name)))
+    # The shared group is the longest unit (~7 of the suite's ~28 CPU minutes): handed out first, it
+    # does not leave one worker running alone at the end. (A stable sort: file order is kept otherwise.)
+    items.sort(key=lambda item: item.path.name not in _SHARED_GROUPS)
 
 
 class QuickExperiments:
