@@ -26,6 +26,7 @@ from typing import Callable
 from brax.envs.base import Env
 
 from endojax.agents.train import TrainConfig, train, train_preset
+from endojax.evaluation import EVAL_RANDOMISATION
 from endojax.env.toy import PointNavigation, PointNavigationConfig
 
 
@@ -43,6 +44,11 @@ class RunPreset:
     description: str
 
 
+# Domain randomisation of the guidewire presets (the experiments' EVAL_RANDOMISATION: wire stiffness
+# x0.8-1.2, wall friction 0.05-0.15, 5% actuator noise), so that evaluation episodes differ: without
+# it every episode on a fixed arch starts from the same state and the simulation is deterministic.
+RANDOMISATION = dict(EVAL_RANDOMISATION)
+
 PRESETS: dict[str, RunPreset] = {
     "cpu-toy": RunPreset(
         make_env=lambda **kw: PointNavigation(PointNavigationConfig(**kw)),
@@ -58,7 +64,8 @@ PRESETS: dict[str, RunPreset] = {
         description="toy task at GPU scale (4096 envs, paper-sized networks): trainer throughput",
     ),
     "cpu": RunPreset(
-        make_env=lambda **kw: _arch_env(**{"targets": ("lsa",), "max_steps": 60, "n_body": 6, "n_tip": 4, **kw}),
+        make_env=lambda **kw: _arch_env(**{"targets": ("lsa",), "max_steps": 60, "n_body": 6, "n_tip": 4,
+                                           **RANDOMISATION, **kw}),
         config=train_preset("cpu-toy", num_envs=8, unroll_length=8, episode_length=60,
                             replay_capacity_episodes=200, learning_starts_env_steps=512,
                             random_actions_env_steps=512, total_env_steps=4_096, unrolls_per_chunk=8,
@@ -70,14 +77,10 @@ PRESETS: dict[str, RunPreset] = {
     # Measured on an H200 before the randomisation below: 100% deterministic success from 1.2M env
     # steps (197 s wall clock, compile included) on (benchmarks/train_gpu-arch-10seg-lccafix_*).
     # The 10-segment wire: the 20-segment default costs 2.7x per env step (benchmarks/env_nvidia-h200*).
-    # No replay in the checkpoints (4M transitions): resuming this preset is approximate. Domain
-    # randomisation (wire stiffness x0.8-1.2, friction 0.05-0.15, 5% actuator noise; the experiments'
-    # EVAL_RANDOMISATION) so that the 50 evaluation episodes differ: without it the deterministic
-    # simulation repeats one episode 50 times.
+    # No replay in the checkpoints (4M transitions): resuming this preset is approximate.
     "gpu-arch": RunPreset(
         make_env=lambda **kw: _arch_env(**{"targets": ("lcca",), "max_steps": 200, "n_body": 6, "n_tip": 4,
-                                           "stiffness_scale_range": (0.8, 1.2), "friction_range": (0.05, 0.15),
-                                           "action_noise_std": 0.05, **kw}),
+                                           **RANDOMISATION, **kw}),
         config=train_preset("gpu", num_envs=2048, episode_length=200, replay_capacity_episodes=20_000,
                             total_env_steps=3_000_000, eval_episodes=50, eval_every_chunks=3,
                             checkpoint_replay=False),
