@@ -1085,15 +1085,15 @@ def train(
             recent.append((float(m["episodes"]), float(m.get("success_sum", 0.0))))
             eps = sum(e for e, _ in recent)
             succ = sum(s for _, s in recent) / eps if eps else float("nan")
+            chunk_index = rec["env_steps"] // per_chunk
+            if config.eval_every_chunks > 0 and chunk_index % config.eval_every_chunks == 0:
+                last_eval = run_eval(state, wall)
             # success: of the (exploring) training episodes of the last 10 chunks; eval: the last evaluation's.
             bar.set_postfix(steps_s=f"{rec['env_steps_per_s']:.0f}", success=f"{succ:.2f}",
                             ret=f"{rec.get('episode_return', float('nan')):.2f}",
                             eval=f"{last_eval['success_rate']:.2f}" if last_eval and "success_rate" in last_eval else "-",
                             refresh=False)
             bar.update(rec["env_steps"] - bar.n)
-            chunk_index = rec["env_steps"] // per_chunk
-            if config.eval_every_chunks > 0 and chunk_index % config.eval_every_chunks == 0:
-                last_eval = run_eval(state, wall)
             if config.checkpoint_every_chunks > 0 and chunk_index % config.checkpoint_every_chunks == 0:
                 save(state, wall)
             if max_wall_clock_s is not None and wall >= max_wall_clock_s:
