@@ -150,7 +150,7 @@ def main(argv=None):
                                     out["random_policy_success_rate"])
         fig.savefig(stem.with_suffix(".png"), dpi=110)
         plt.close(fig)
-    print(f"wrote {stem}.json, .md and .png")
+    print(f"wrote {stem}.json, .md" + (" and .png" if out["curve"] else ""))
     return out
 
 

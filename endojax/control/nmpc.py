@@ -40,7 +40,7 @@ Solver (fixed work, so it jits, vmaps and differentiates; ``method="newton"``, t
 * near the wall (no final point feasible): ``polish_iterations`` feasible-descent iterations from
   the kept point, so that the plan still depends on lambda and the intent where braking or a
   scaled-back point won; infeasible starts (no candidate meets d_max): the selection and polish use
-  the braking tube max(d_max, d_C of braking) instead (see :func:`_tube`, :func:`solve`);
+  the braking tube max(d_max, d_C of braking) instead (see :func:`solve`);
 * warm start: :func:`shift` drops the executed u_0 and shifts controls and multipliers.
 
 Two named settings (:func:`named_config`): ``NMPCConfig.accurate()`` (the default: 4 starts x 64
@@ -376,7 +376,7 @@ class _Data(NamedTuple):
     sw: jax.Array  # (H, 5) state weights
     rw: jax.Array  # (2,) (1 - lambda) r
     r: jax.Array  # (2,) r: the metric of the projected intent
-    dm: jax.Array  # (H - 1,) the AL's aim (1 - d_backoff) b_k, b_k the d_C bound at x_2..x_H (see _tube)
+    dm: jax.Array  # (H - 1,) the AL's aim (1 - d_backoff) d_max at x_2..x_H
 
 
 def _predict(mats, d: _Data, u):
@@ -627,23 +627,6 @@ def _g_of_d2(d2, dm):
     """g of squared distances d2 (..., H - 1) for the per-step aims dm (H - 1,) (module docstring)."""
     delta2 = 0.25 * dm * dm
     return (jnp.sqrt(d2 + delta2) - jnp.sqrt(dm * dm + delta2)) / dm
-
-
-def _tube(config, k, x0, seg, dtype):
-    """(H - 1,) d_C bounds b_k at x_2..x_H: ``max(d_max, d_C of braking (u = 0) at x_k)``.
-
-    The fallback bound of :func:`solve` when no candidate meets d_max (an infeasible start: the
-    tip already outside, or its velocity carrying it out): no plan may be farther out than stopping
-    would leave it at any step. Braking meets it, so a choice always exists, and the cost, hence
-    lambda and the intent, still chooses among the plans that do no worse than stopping (rather
-    than the one least violating plan, the same for every lambda). Where braking stays inside the
-    tube this is d_max. The reported ``d_violation_mm`` is always against d_max.
-    """
-    h = config.horizon
-    z = jnp.zeros((1, h), dtype)
-    comps = _rollout_many(k, x0, z, z)
-    d_brake = jnp.sqrt(_min_sq_distance(comps[0][0, 2:], comps[1][0, 2:], seg))
-    return jnp.maximum(jnp.asarray(config.d_max_mm, dtype), d_brake)
 
 
 def _al_many(config, k: _Consts, d: _Data, u, mu, rho):
@@ -941,8 +924,7 @@ def solve(
     kappa, eps = config.kappa_max_rad_mm, config.eps_mm_s
     k = _consts(h, config.dt_s, config.smoothing)
     seg = kinematic.polyline_segments(path_xy)
-    bound = _tube(config, k, x0, seg, dtype)  # d_max, or braking's d_C where braking leaves the tube
-    # The AL aims inside d_max at every step (the tube bound only enters the selection, see below).
+    # The AL aims inside d_max at every step (braking's tube only enters the selection, see below).
     d = _Data(
         x0=x0,
         u_rl=u_rl,
@@ -1007,6 +989,13 @@ def solve(
         j_all = j_all + jnp.sum(d.sw[:, i] * (comps[i][:, 1:] - x_ref[1:, i]) ** 2, axis=1)
     d2 = _min_sq_distance(comps[0][:, 2:], comps[1][:, 2:], d.seg)
     dist = jnp.sqrt(d2)
+    # The fallback bound when no candidate meets d_max (an infeasible start: the tip already outside,
+    # or its velocity carrying it out): b_k = max(d_max, d_C of braking at x_k), k = 2..H. No plan may
+    # be farther out than stopping would leave it at any step; braking (row 2 n_s) meets it, so a
+    # choice always exists, and the cost (hence lambda and the intent) still chooses among the plans
+    # that do no worse than stopping, rather than the one least violating plan, the same for every
+    # lambda. Where braking stays inside the tube this is d_max.
+    bound = jnp.maximum(jnp.asarray(config.d_max_mm, dtype), dist[2 * n_s])  # (H - 1,)
     viol_all = jnp.max(jnp.maximum(dist - config.d_max_mm, 0.0), axis=1)  # reported: against d_max
     viol_tube = jnp.max(jnp.maximum(dist - bound, 0.0), axis=1)  # = viol_all wherever braking is inside
     # Keep the feasible candidate (d_C <= d_max, to 1e-3 d_max) of lowest cost; if there is none
