@@ -569,14 +569,13 @@ def _presets() -> dict:
     )
     full = ExperimentPreset(
         name="full",
-        # One H100 for about 30 minutes in all: the 10-segment wire of the `cpu` training preset
-        # (the 20-segment default about doubles the step cost and, going by the 10-segment H200
-        # record in benchmarks/raw, compile time is already minutes at 4096 envs), 1024 envs, and
-        # the gpu-arch preset's episode limit, learning rate, temperature and replay ratio.
+        # One GPU for about 30 minutes in all: the gpu-arch training preset (10-segment wire,
+        # 2048 envs, 3M env steps; it learned the LCCA alone in 1.2M steps on an H200,
+        # benchmarks/train_gpu-arch-10seg-lccafix_*) with the three targets.
         env_kw=(("max_steps", 200), ("n_body", 6), ("n_tip", 4)) + EVAL_RANDOMISATION,
-        train=train_preset("gpu", num_envs=1024, episode_length=200, replay_capacity_episodes=5_000,
-                           total_env_steps=3_000_000, update_to_data=1 / 256, init_alpha=0.1, learning_rate=1e-3,
-                           eval_episodes=50, eval_every_chunks=10, checkpoint_every_chunks=8),
+        train=train_preset("gpu", num_envs=2048, episode_length=200, replay_capacity_episodes=20_000,
+                           total_env_steps=3_000_000, eval_episodes=50, eval_every_chunks=10,
+                           checkpoint_every_chunks=8),
         episodes=50, rollouts=20, block=600, lambdas=tuple(round(0.1 * i, 1) for i in range(11)),
         # trainer_eval=False: the trainer's two evaluation programs would add minutes of GPU compile
         # per algorithm; the experiments evaluate with their own rollouts (metrics.jsonl is still written).
