@@ -618,6 +618,8 @@ def add_common_args(ap) -> None:
                     help="SAC policy to evaluate: policy folder, checkpoint or run folder (skips training)")
     ap.add_argument("--budget-s", type=float, default=None,
                     help="time box of the training in this command [s] (full default 400; re-run to resume)")
+    ap.add_argument("--total-env-steps", type=int, default=None,
+                    help="training length per algorithm (default: preset, full 3M); pass the same value on every call")
     ap.add_argument("--train-only", action="store_true", help="train / resume the policies, then stop")
     ap.add_argument("--seed", type=int, default=0, help="seed of the evaluation reset and policy keys")
     ap.add_argument("--episodes", type=int, default=None, help="evaluation episodes per row (default: preset)")
@@ -636,10 +638,14 @@ def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoi
     root = Path(args.run_root or f"runs/experiments/{preset.name}")
     run_dir = root / algorithm
     budget = args.budget_s if args.budget_s is not None else preset.budget_s
-    t = train_with_budget(env, preset.train_config(algorithm), run_dir, budget_s=budget,
+    config = preset.train_config(algorithm)
+    if getattr(args, "total_env_steps", None):
+        config = config.replace(total_env_steps=int(args.total_env_steps))
+    t = train_with_budget(env, config, run_dir, budget_s=budget,
                           env_name=f"NavigationEnv(default arch, {'/'.join(TARGETS)}, {preset.name})",
                           trainer_eval=preset.trainer_eval)
     info = {"source": str(run_dir), "checkpoint": t["checkpoint"], "env_steps": t["env_steps"],
+            "total_env_steps": int(config.total_env_steps),
             "finished": t["finished"], "train_wall_clock_s_this_call": t["wall_clock_s"], "trained_here": True}
     print(f"[{algorithm}] {run_dir}: {t['env_steps']} env steps, "
           f"{'finished' if t['finished'] else 'NOT finished'} ({t['wall_clock_s']:.0f} s this call)", flush=True)
