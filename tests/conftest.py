@@ -10,13 +10,29 @@ suite runs in two workers: pyproject.toml) each worker has its own cache.
 """
 
 import copy
+import importlib.util
 import shutil
 import tempfile
+from pathlib import Path
 
 import jax
 import pytest
 
 _SESSION_CACHE = None
+
+
+@pytest.fixture(scope="session")
+def experiment_script():
+    """`experiment_script("show_vessel")`: experiments/show_vessel.py as a module (the scripts are not a package)."""
+
+    def load(name):
+        path = Path(__file__).parents[1] / "experiments" / f"{name}.py"
+        spec = importlib.util.spec_from_file_location(name, path)
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+
+    return load
 
 
 def pytest_configure(config):

@@ -9,7 +9,6 @@ compiles two more programs and is left out here (--skip-generalisation);
 `python experiments/compare_anatomies.py --quick` runs it.
 """
 
-import importlib.util
 import json
 import math
 from pathlib import Path
@@ -17,14 +16,6 @@ from pathlib import Path
 import pytest
 
 from endojax import evaluation as E
-
-
-def _load(name):
-    path = Path(__file__).parents[1] / "experiments" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.fixture(scope="module")
@@ -46,9 +37,9 @@ def shared(quick_experiments):
 
 
 @pytest.fixture(scope="module")
-def run_root(tmp_path_factory, shared):
+def run_root(tmp_path_factory, shared, experiment_script):
     root = tmp_path_factory.mktemp("exp_runs")
-    prov = _load("compare_anatomies").main(["--quick", "--train-only", "--run-root", str(root)])
+    prov = experiment_script("compare_anatomies").main(["--quick", "--train-only", "--run-root", str(root)])
     assert prov["sac"]["finished"] and prov["ddpg"]["finished"]
     return root
 
@@ -59,9 +50,9 @@ def _read(out: Path, figures):
     return json.loads((out / "results.json").read_text())
 
 
-def test_ablation_lambda_quick(run_root, tmp_path):
+def test_ablation_lambda_quick(run_root, tmp_path, experiment_script):
     out = tmp_path / "ablation"
-    _load("ablation_lambda").main(["--quick", "--run-root", str(run_root), "--out", str(out)])
+    experiment_script("ablation_lambda").main(["--quick", "--run-root", str(run_root), "--out", str(out)])
     r = _read(out, ["lambda_heatmap.png"])
     preset = E.experiment_preset(True)
     assert r["lambdas"] == list(preset.lambdas)
@@ -77,9 +68,9 @@ def test_ablation_lambda_quick(run_root, tmp_path):
     assert "lambda=0.1" in (out / "results.md").read_text()
 
 
-def test_trajectory_consistency_quick(run_root, tmp_path):
+def test_trajectory_consistency_quick(run_root, tmp_path, experiment_script):
     out = tmp_path / "traj"
-    _load("trajectory_consistency").main(["--quick", "--run-root", str(run_root), "--out", str(out)])
+    experiment_script("trajectory_consistency").main(["--quick", "--run-root", str(run_root), "--out", str(out)])
     r = _read(out, ["trajectories_3d.png", "density_xy.png", "density_xz.png"])
     assert set(r["methods"]) == {"RL", "RL + NMPC"} and r["align"] == "arclength"
     for m in r["methods"].values():
@@ -93,9 +84,9 @@ def test_trajectory_consistency_quick(run_root, tmp_path):
     assert set(r["reduction"]) >= {"sigma_x", "sigma_w_xy"}
 
 
-def test_compare_anatomies_quick(run_root, tmp_path):
+def test_compare_anatomies_quick(run_root, tmp_path, experiment_script):
     out = tmp_path / "compare"
-    _load("compare_anatomies").main(["--quick", "--run-root", str(run_root), "--out", str(out),
+    experiment_script("compare_anatomies").main(["--quick", "--run-root", str(run_root), "--out", str(out),
                                      "--skip-generalisation"])
     r = _read(out, ["comparison.png"])
     preset = E.experiment_preset(True)
