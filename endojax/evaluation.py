@@ -623,6 +623,8 @@ def add_common_args(ap) -> None:
     ap.add_argument("--train-only", action="store_true", help="train / resume the policies, then stop")
     ap.add_argument("--seed", type=int, default=0, help="seed of the evaluation reset and policy keys")
     ap.add_argument("--episodes", type=int, default=None, help="evaluation episodes per row (default: preset)")
+    ap.add_argument("--block", type=int, default=None,
+                    help="lanes per compiled rollout call (default: preset, full 600; smaller on a CPU)")
     ap.add_argument("--no-cache", action="store_true", help="no persistent compilation cache (.jax_cache)")
 
 
@@ -661,6 +663,8 @@ def setup(args):
     if not args.no_cache:
         enable_compilation_cache(".jax_cache")
     preset = experiment_preset(args.quick)
+    if getattr(args, "block", None):
+        preset = dataclasses.replace(preset, block=int(args.block))
     return preset, experiment_env(preset)
 
 
