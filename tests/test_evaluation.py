@@ -120,3 +120,33 @@ def test_summarize(setup):
     assert 0.0 <= s["near_wall_step_fraction"] <= 1.0
     for k in ("path_ratio", "return", "wall_force_mean_un", "clearance_min_mm"):
         assert np.isfinite(s[k]["mean"])
+
+
+def test_command_line_overrides_reach_the_preset_and_the_trainer(monkeypatch, tmp_path):
+    """--block changes the preset the scripts get; --total-env-steps the config they train with."""
+    import argparse
+
+    ap = argparse.ArgumentParser()
+    E.add_common_args(ap)
+    args = ap.parse_args(["--quick", "--no-cache", "--block", "5", "--total-env-steps", "96",
+                          "--run-root", str(tmp_path)])
+    monkeypatch.setattr(E, "experiment_env", lambda preset, tree=None: "env")
+    preset, env = E.setup(args)
+    assert preset.block == 5 and env == "env"
+    assert E.experiment_preset(True).block != 5  # the shared preset is untouched
+
+    seen = {}
+
+    def fake_train(env, config, run_dir, **kw):
+        seen["config"], seen["run_dir"] = config, run_dir
+        return {"finished": False, "env_steps": 64, "checkpoint": None, "wall_clock_s": 0.0, "summary": None}
+
+    monkeypatch.setattr(E, "train_with_budget", fake_train)
+    pol, info = E.provide_policy("ddpg", args, preset, env)
+    assert pol is None and not info["finished"]
+    assert seen["config"].total_env_steps == 96 and info["total_env_steps"] == 96
+    assert seen["config"].algorithm == "ddpg" and seen["run_dir"] == tmp_path / "ddpg"
+    # Without the flag: the preset's length.
+    args = ap.parse_args(["--quick", "--no-cache", "--run-root", str(tmp_path)])
+    E.provide_policy("sac", args, preset, env)
+    assert seen["config"].total_env_steps == preset.train.total_env_steps != 96
