@@ -47,6 +47,7 @@ import numpy as np
 from endojax.agents.networks import ActorCriticNetworks, NetworkConfig, squashed_gaussian
 from endojax.control import nmpc
 from endojax.control.refine import RefineCarry, init_carry, refine
+from endojax.env.navigation import MILD_RANDOMISATION
 
 
 # ----------------------------------------------------------------------------- policies
@@ -500,12 +501,6 @@ TARGETS = ("bct", "lcca", "lsa")  # brachiocephalic, left common carotid, left s
 HELD_OUT_SEED = 2026  # generated arches for the generalisation row (training uses only the default arch)
 
 
-# Mild domain randomisation, in training and evaluation alike: without it a deterministic policy
-# on the deterministic simulation repeats one episode 50 times from identical reset states (the
-# env has no start randomisation), so mean +- std over "50 episodes" would be one episode. With it
-# the episodes differ by wire stiffness, wall friction and actuator noise (from the reset key).
-EVAL_RANDOMISATION = (("stiffness_scale_range", (0.8, 1.2)), ("friction_range", (0.05, 0.15)),
-                      ("action_noise_std", 0.05))
 # NMPC distance-to-centreline bound used by the experiments [mm]. NMPCConfig's 2 mm default is
 # infeasible from the env's start state: the J-tip lies 10.9 mm from the projected centreline at
 # reset (default arch, all three targets), so the refined wire never advanced (quick run: path
@@ -556,7 +551,7 @@ def _presets() -> dict:
     quick = ExperimentPreset(
         name="quick",
         # 7-segment wire and 12-step episodes: the MJX programs compile in about a minute on CPU.
-        env_kw=(("max_steps", 12), ("n_body", 4), ("n_tip", 3)) + EVAL_RANDOMISATION,
+        env_kw=(("max_steps", 12), ("n_body", 4), ("n_tip", 3)) + MILD_RANDOMISATION,
         train=train_preset("cpu-toy", num_envs=4, unroll_length=8, episode_length=12, replay_capacity_episodes=20,
                            learning_starts_env_steps=64, random_actions_env_steps=64, total_env_steps=256,
                            unrolls_per_chunk=2, eval_every_chunks=0, eval_episodes=4, checkpoint_every_chunks=0,
@@ -572,7 +567,7 @@ def _presets() -> dict:
         # One GPU for about 30 minutes in all: the gpu-arch training preset (10-segment wire,
         # 2048 envs, 3M env steps; it learned the LCCA alone in 1.2M steps on an H200,
         # benchmarks/train_gpu-arch-10seg-lccafix_*) with the three targets.
-        env_kw=(("max_steps", 200), ("n_body", 6), ("n_tip", 4)) + EVAL_RANDOMISATION,
+        env_kw=(("max_steps", 200), ("n_body", 6), ("n_tip", 4)) + MILD_RANDOMISATION,
         train=train_preset("gpu", num_envs=2048, episode_length=200, replay_capacity_episodes=20_000,
                            total_env_steps=3_000_000, eval_episodes=50, eval_every_chunks=10,
                            checkpoint_every_chunks=8),
@@ -641,7 +636,7 @@ def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoi
     run_dir = root / algorithm
     budget = args.budget_s if args.budget_s is not None else preset.budget_s
     config = preset.train_config(algorithm)
-    if getattr(args, "total_env_steps", None):
+    if args.total_env_steps:
         config = config.replace(total_env_steps=int(args.total_env_steps))
     t = train_with_budget(env, config, run_dir, budget_s=budget,
                           env_name=f"NavigationEnv(default arch, {'/'.join(TARGETS)}, {preset.name})",
@@ -663,7 +658,7 @@ def setup(args):
     if not args.no_cache:
         enable_compilation_cache(".jax_cache")
     preset = experiment_preset(args.quick)
-    if getattr(args, "block", None):
+    if args.block:
         preset = dataclasses.replace(preset, block=int(args.block))
     return preset, experiment_env(preset)
 

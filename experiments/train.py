@@ -26,7 +26,7 @@ from typing import Callable
 from brax.envs.base import Env
 
 from endojax.agents.train import TrainConfig, train, train_preset
-from endojax.evaluation import EVAL_RANDOMISATION
+from endojax.env.navigation import MILD_RANDOMISATION
 from endojax.env.toy import PointNavigation, PointNavigationConfig
 
 
@@ -44,10 +44,9 @@ class RunPreset:
     description: str
 
 
-# Domain randomisation of the guidewire presets (the experiments' EVAL_RANDOMISATION: wire stiffness
-# x0.8-1.2, wall friction 0.05-0.15, 5% actuator noise), so that evaluation episodes differ: without
-# it every episode on a fixed arch starts from the same state and the simulation is deterministic.
-RANDOMISATION = dict(EVAL_RANDOMISATION)
+# The guidewire presets' domain randomisation (wire stiffness x0.8-1.2, wall friction 0.05-0.15, 5%
+# actuator noise), as in the experiments, so that evaluation episodes differ (see MILD_RANDOMISATION).
+RANDOMISATION = dict(MILD_RANDOMISATION)
 
 PRESETS: dict[str, RunPreset] = {
     "cpu-toy": RunPreset(

@@ -114,6 +114,14 @@ def default_config() -> NavigationConfig:
     return NavigationConfig()
 
 
+# Mild domain randomisation (NavigationConfig overrides, as (field, value) pairs so that frozen presets
+# can hold them), used by the guidewire training presets and the experiments alike: the env has no
+# start randomisation, so without it a deterministic policy on a fixed arch repeats one episode 50
+# times from identical reset states, and mean +- std over "50 episodes" would be one episode. With it
+# the episodes differ by wire stiffness, wall friction and actuator noise (drawn from the reset key).
+MILD_RANDOMISATION = (("stiffness_scale_range", (0.8, 1.2)), ("friction_range", (0.05, 0.15)),
+                      ("action_noise_std", 0.05))
+
 DISTAL_BODY_MAX_MM = 9.0  # default_wire: longest distal body segment (mm) unless body_growth is given
 
 
