@@ -98,30 +98,35 @@ def main(argv=None):
 
     per = evaluate(env, keys)
     table = {t: {name: E.summarize(per[name][t]) for name in METHODS} for t in E.TARGETS}
-    agg = _aggregate(per)
-    general = None
+    result = {
+        "experiment": EXPERIMENT, "mode": preset.name, "episodes_per_target": n_ep, "seed": args.seed,
+        "lambda_mpc": lam, "deterministic_policies": True, "targets": E.TARGETS, "table": table,
+        "aggregate": _aggregate(per), "generalisation": None,
+        "per_episode": {name: {t: {k: v.tolist() for k, v in per[name][t].items() if k not in ("tip_mm", "tip_xy")}
+                               for t in E.TARGETS} for name in METHODS},
+        "policies": prov, "nmpc_config": ncfg.__dict__, "env": {"kw": dict(preset.env_kw), "targets": E.TARGETS},
+        "hardware": E.hardware(), "published": PUBLISHED, "command": sys.argv,
+    }
+
+    def write(status: str):
+        result.update(status=status, compile_plus_first_block_s=[e.compile_s for e in evaluators],
+                      rollout_s=[e.run_s for e in evaluators], wall_clock_s=time.perf_counter() - t_start)
+        E.write_json(out / "results.json", result)
+        (out / "results.md").write_text(_markdown(result))
+
+    # The main table is written before the generalisation row, so an interrupted run keeps it.
+    write("complete" if args.skip_generalisation else "main table only (generalisation running)")
+    _figure(out / "comparison.png", table)
     if not args.skip_generalisation:
         bank, configs = E.held_out_bank(preset)
         env_bank = E.experiment_env(preset, bank)
         keys_bank = {t: E.keys_for_target(env_bank, t, n_ep, args.seed + 7) for t in E.TARGETS}
         per_bank = evaluate(env_bank, keys_bank)
-        general = {"arches": [c.__dict__ for c in configs], "seed": E.HELD_OUT_SEED,
-                   "per_target": {t: {name: E.summarize(per_bank[name][t]) for name in METHODS} for t in E.TARGETS},
-                   **_aggregate(per_bank)}
-    result = {
-        "experiment": EXPERIMENT, "mode": preset.name, "episodes_per_target": n_ep, "seed": args.seed,
-        "lambda_mpc": lam, "deterministic_policies": True, "targets": E.TARGETS, "table": table, "aggregate": agg,
-        "generalisation": general,
-        "per_episode": {name: {t: {k: v.tolist() for k, v in per[name][t].items() if k not in ("tip_mm", "tip_xy")}
-                               for t in E.TARGETS} for name in METHODS},
-        "policies": prov, "nmpc_config": ncfg.__dict__, "env": {"kw": dict(preset.env_kw), "targets": E.TARGETS},
-        "hardware": E.hardware(), "compile_plus_first_block_s": [e.compile_s for e in evaluators],
-        "rollout_s": [e.run_s for e in evaluators], "wall_clock_s": time.perf_counter() - t_start,
-        "published": PUBLISHED, "command": sys.argv,
-    }
-    E.write_json(out / "results.json", result)
-    (out / "results.md").write_text(_markdown(result))
-    _figure(out / "comparison.png", table)
+        result["generalisation"] = {
+            "arches": [c.__dict__ for c in configs], "seed": E.HELD_OUT_SEED,
+            "per_target": {t: {name: E.summarize(per_bank[name][t]) for name in METHODS} for t in E.TARGETS},
+            **_aggregate(per_bank)}
+        write("complete")
     print(f"results in {out}")
     return result
 
@@ -211,6 +216,8 @@ def _markdown(r: dict) -> str:
              f"deterministic policies; ours = SAC + NMPC at lambda = {r['lambda_mpc']}. Hardware: {hw['device']} "
              f"({hw['cpu']}, {hw['cpu_count']} cores), jax {hw['jax']}; wall clock {r['wall_clock_s']:.0f} s. "
              f"Policies: SAC `{r['policies']['sac']['source']}`, DDPG `{r['policies']['ddpg']['source']}`.", ""]
+    if r.get("status", "complete") != "complete":
+        lines += [f"**Status: {r['status']}.**", ""]
     lines += table_lines(r["table"]) + ["", "Aggregated:", ""] + agg_lines(r["aggregate"])
     if r["generalisation"] is not None:
         g = r["generalisation"]

@@ -100,5 +100,5 @@ def test_compare_anatomies_quick(run_root, tmp_path, experiment_script):
     assert set(agg["success"]) == {"SAC", "DDPG", "Ours"}
     assert agg["success"]["Ours"]["n"] == 3 * preset.episodes
     assert set(agg["welch_steps_vs"]) == {"SAC", "DDPG"}
-    assert r["generalisation"] is None
+    assert r["generalisation"] is None and r["status"] == "complete"
     assert "Welch" in (out / "results.md").read_text()
