@@ -121,6 +121,59 @@ def test_deepest_point_at_a_rim_and_its_normal():
     assert float(golden.normal[0, 1]) < -0.99
 
 
+def test_two_slots_of_a_lever_hold_both_its_contacts():
+    """A 31 mm body segment levered over the introducer's rim touches the wall twice: at the rim (t = 0.59) and,
+    on the opposite side, at its proximal end (t = 1), both in the same half of its axis. Two slots at the two
+    deepest local maxima of the axis ("maxima", the default) hold both; the deepest point of each half ("parts",
+    the earlier design) holds one of them (and the far half's deepest point, in the wide sphere), so a contact came
+    and went and the wire sank 1 mm past the wall at the mouth (docs/physics.md, "Stability")."""
+    rim, end = jnp.array([-0.45, 0.75, 0.0]), jnp.array([-13.0, -0.7, 0.0])  # rim contact, proximal end
+    u = (end - rim) / jnp.linalg.norm(end - rim)
+    a = rim - 18.0 * u  # the distal end, in the sphere
+    a, b = a[None], end[None]
+    t = jnp.linspace(0.0, 1.0, 8001)
+    dense = np.asarray(rim_sdf(a[0] + t[:, None] * (b - a)[0]))
+    t_rim = float(t[np.argmax(np.where(np.asarray(t) < 0.9, dense, -np.inf))])
+    assert 0.55 < t_rim < 0.65 and dense[-1] > -0.35 and dense.max() > -0.35  # both within 0.1 mm of touching
+    two = lambda rank, t0, t1: contact.SlotLayout(np.array([1, 1]), np.array(t0), np.array(t1), np.array([-1, -1]),
+                                                  np.array([-1, -1]), np.array(rank))
+    maxima = np.sort(np.asarray(contact.slot_parameters(rim_sdf, jnp.tile(a, (2, 1)), jnp.tile(b, (2, 1)),
+                                                        two([0, 1], [0.0, 0.0], [1.0, 1.0]), 5, 10)))
+    parts = np.sort(np.asarray(contact.slot_parameters(rim_sdf, jnp.tile(a, (2, 1)), jnp.tile(b, (2, 1)),
+                                                       two([-1, -1], [0.0, 0.5], [0.5, 1.0]), 5, 10)))
+    assert abs(maxima[0] - t_rim) < 0.005 and maxima[1] == pytest.approx(1.0, abs=1e-6)
+    # the halves: one of the two contacts has no slot (here the rim, the deeper one: the proximal half's samples
+    # bracket its end; the distal half's deepest point is its end at t = 0, in the sphere)
+    assert np.min(np.abs(parts - t_rim)) > 0.05 or np.min(np.abs(parts - 1.0)) > 0.05
+    # the local maxima are the largest first, and k slots never share a sample bracket
+    f = jnp.array([[0.0, 3.0, 1.0, 2.5, 2.4, 0.5, 0.7, 0.1, 0.0]])
+    np.testing.assert_array_equal(contact.top_local_maxima(f, 3), [[1, 3, 6]])
+
+
+def test_a_peak_between_samples_is_kept_by_the_previous_point():
+    """The rim is a sharp peak of the SDF along the axis: 4.6 mm samples can straddle it with both below a slowly
+    rising wall contact elsewhere on the segment, and then it is no sampled local maximum at all (seen in the
+    stress replays: the slot lost the rim for one step and the wire sank 1 mm there). The last step's point,
+    an extra sample, keeps it once found."""
+    x_r, length = 25.075, 36.6  # the peak 2.2 mm past the sample at 22.875 mm (k = 2: 9 samples, 4.575 mm apart)
+
+    def profile(p):  # the rim's peak; the wall near the proximal end (rising); the wide sphere at the distal end
+        x = p[..., 0]
+        rim = -0.3 - 0.2 * jnp.abs(x - x_r)
+        wall = -0.6 + 0.01 * (x - x_r) - jnp.maximum(x_r - 3.0 - x, 0.0)
+        return jnp.maximum(jnp.maximum(rim, wall), -3.0 - 0.5 * x)
+
+    a, b = jnp.array([[0.0, 0.0, 0.0]]), jnp.array([[length, 0.0, 0.0]])
+    t_r = x_r / length
+    blind = np.asarray(contact.local_maxima_parameters(profile, a, b, 2, 5, 10))[0]
+    # the samples' local maxima are the two ends: the peak, the deepest point of the segment, has no slot
+    np.testing.assert_allclose(np.sort(blind), [0.0, 1.0], atol=1e-6)
+    # the peak found one step earlier, 0.2 mm away (it moves as the wire slides)
+    kept = np.asarray(contact.local_maxima_parameters(profile, a, b, 2, 5, 10, jnp.array([[t_r + 0.2 / length,
+                                                                                          1.0]])))[0]
+    assert np.min(np.abs(kept - t_r)) < 0.01 / length and np.max(kept) == pytest.approx(1.0)  # the peak and the end
+
+
 def test_parabolic_refinement_finds_an_interior_maximum():
     # inside a sphere lumen centred above the capsule's middle, the axis is deepest... at its ends; outside a
     # sphere (an obstacle), it is deepest at the foot of the perpendicular: the interior maximum

@@ -182,6 +182,37 @@ def test_random_actuation_in_a_batch_is_stable_and_inside(model):
     assert np.all(np.isfinite(np.asarray(d.qpos)))
 
 
+def test_wire_levered_over_the_introducer_mouth_stays_inside():
+    """The GPU stress run's failures (issue 3; benchmarks/raw/env_failure_diagnosis_cpu_2026-12-13.txt).
+
+    experiments/bench_env.py's stress protocol (default arch, 10-segment wire, forward-biased random actions from
+    reset), its seed 105 and 16 of its 64 environments, the first 7 of which failed within 24 control steps with
+    the earlier contact slots (one per half of each body segment): the 37 mm body segment behind the J levered
+    over the introducer's mouth, its slot lost the rim for a step, and the drive pushed it 1 mm into the
+    introducer's wall (docs/physics.md, "The stress run's 0.17%"). With the slots at the segment's two deepest
+    local maxima, kept from step to step, none fails.
+    """
+    from endojax.anatomy.arch import default_arch
+    from endojax.env.navigation import make_env
+
+    # the environment, batch and jitted functions of tests/test_navigation_env.py's arch_env: one compile for both
+    env = make_env(default_arch(), targets=("lcca",), max_steps=1000, n_body=6, n_tip=4, length_mm=250.0)
+    reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+    envs, steps = np.array([14, 60, 36, 40, 58, 42, 32, 0, 1, 2, 3, 4, 5, 6, 7, 8]), 24
+    rng = jax.random.PRNGKey(105)
+    k0, rng = jax.random.split(rng)
+    state = reset(jax.random.split(k0, len(envs)))
+    worst = -np.inf
+    for t in range(steps):  # bench_env.make_rollout's actions for its batch of 64
+        rng, ka, _ = jax.random.split(rng, 3)
+        a = jax.random.uniform(ka, (64, 2), minval=-1.0, maxval=1.0)
+        state = step(state, a.at[:, 0].set(jnp.abs(a[:, 0]) * 0.8 + 0.2)[envs])
+        failed = np.asarray(state.metrics["failure"])
+        assert not np.any(failed), f"step {t}: environments {envs[failed > 0].tolist()} failed"
+        worst = max(worst, float(jnp.max(state.metrics["penetration_max_mm"])))
+    assert worst < 0.75
+
+
 def test_nan_in_one_environment_stays_there():
     n_env, bad = 16, 5  # the random-actuation test's batch: one compiled chunk for both
     d0 = jax.vmap(lambda a: PHYS.init(PHYS.model, rotation_rad=a))(jnp.linspace(0.0, 3.0, n_env))

@@ -4,7 +4,8 @@ MJX collides meshes only as convex hulls, so the lumen cannot be a collision geo
 wire own contact slots (explicit ``<pair>``s against a static proxy sphere, see ``guidewire.py``; a slot covers
 part of a capsule's axis, ``SlotLayout``). After
 ``mjx.collision`` has filled the slots (with meaningless sphere-capsule results but the right friction, solref,
-solimp, margin and condim from the pairs), ``write_sdf_contacts`` overwrites each slot's
+solimp, margin and condim from the pairs), ``write_sdf_contacts`` overwrites each slot's (and remembers the slots'
+points along their capsules in ``d.userdata``, extra samples for the next step: ``local_maxima_parameters``)
 
 * ``dist``: ``-(sdf(p*) + r)``, minus the penetration of the deepest point ``p*`` on the slot's part of the axis,
 * ``pos``: midway between the wall point and the capsule surface point along the SDF gradient,
@@ -40,12 +41,14 @@ class DeepestPoints(NamedTuple):
     sdf: (C,) mm, SDF there (> 0: the axis is outside the lumen).
     normal: (C, 3) unit, -grad sdf: the wall's normal pointing into the lumen.
     penetration: (C,) mm, ``sdf + radius``: how far the capsule surface reaches past the wall (> 0 penetrates).
+    parameter: (C,) the point's parameter along the capsule's axis (``slot_points``; None elsewhere).
     """
 
     axis_point: jax.Array
     sdf: jax.Array
     normal: jax.Array
     penetration: jax.Array
+    parameter: jax.Array | None = None
 
 
 def introducer_sdf(p: jax.Array, insertion_point: jax.Array, insertion_dir: jax.Array, length_mm: float,
@@ -93,6 +96,16 @@ def deepest_parameter(sdf_fn: SdfFn, a: jax.Array, b: jax.Array, n_samples: int,
     ab = b - a
     f = sdf_fn(a[:, None, :] + t[None, :, None] * ab[:, None, :])  # (C, S)
     i = jnp.argmax(f, axis=1)
+    return _refine_sample(sdf_fn, a, ab, f, i, refine)
+
+
+def _refine_sample(sdf_fn: SdfFn, a: jax.Array, ab: jax.Array, f: jax.Array, i: jax.Array, refine: int) -> jax.Array:
+    """(C,) parameter of the maximum near sample ``i`` (C,) of the samples ``f`` (C, S) at linspace(0, 1, S).
+
+    ``deepest_parameter``'s refinement: golden-section over the bracket [i - 1, i + 1] (``refine > 0``) or a
+    parabola (``refine == 0``); the result is never worse than sample i.
+    """
+    n_samples = f.shape[1]
     last = max(n_samples - 1, 1)
     if refine > 0 and n_samples >= 2:
         along = lambda s: sdf_fn(a + s[:, None] * ab)  # (C,) -> (C,)
@@ -126,7 +139,103 @@ def deepest_parameter(sdf_fn: SdfFn, a: jax.Array, b: jax.Array, n_samples: int,
         # stay within one sample of the best sample
         u = jnp.clip(c + shift, jnp.maximum(i - 1, 0), jnp.minimum(i + 1, n_samples - 1))
         return jnp.where(curv < -1e-12, u, i.astype(u.dtype)) / last
-    return i.astype(t.dtype) / last
+    return i.astype(f.dtype) / last
+
+
+def top_local_maxima(f: jax.Array, k: int) -> jax.Array:
+    """(C, k) indices of the k largest local maxima of samples ``f`` (C, S) (in order along the axis), largest first.
+
+    A sample is a local maximum if no neighbour exceeds it (an end sample has one neighbour). Each pick removes
+    its own and its neighbours' indices, so the brackets [i - 1, i + 1] of the picks never overlap beyond an end
+    point. Where fewer than k local maxima remain, the largest remaining samples fill in.
+    """
+    n = f.shape[1]
+    neg = jnp.full_like(f[:, :1], -jnp.inf)
+    left = jnp.concatenate([neg, f[:, :-1]], axis=1)
+    right = jnp.concatenate([f[:, 1:], neg], axis=1)
+    is_max = (f >= left) & (f >= right)
+    # local maxima rank before every other sample (SDF values here are mm, far below the offset)
+    score = jnp.where(is_max, f, f - 1.0e4)
+    idx = jnp.arange(n)
+    picks = []
+    for _ in range(k):
+        i = jnp.argmax(score, axis=1)
+        picks.append(i)
+        score = jnp.where(jnp.abs(idx[None, :] - i[:, None]) <= 1, -jnp.inf, score)
+    return jnp.stack(picks, axis=1)
+
+
+def _refine_bracket(sdf_fn: SdfFn, a: jax.Array, ab: jax.Array, lo: jax.Array, mid: jax.Array, hi: jax.Array,
+                    f_lo: jax.Array, f_mid: jax.Array, f_hi: jax.Array, refine: int) -> jax.Array:
+    """(C,) parameter of the maximum in [lo, hi] (C,) around the sample ``mid`` (the best of the three samples).
+
+    Golden-section search (``refine > 0`` iterations) or, with ``refine == 0``, the vertex of the parabola through
+    the three samples; the result is never worse than ``mid``.
+    """
+    if refine > 0:
+        along = lambda s: sdf_fn(a + s[:, None] * ab)  # (C,) -> (C,)
+        c = hi - GOLDEN * (hi - lo)
+        e = lo + GOLDEN * (hi - lo)
+        fc, fe = along(c), along(e)
+
+        def shrink(_, x):
+            lo, hi, c, e, fc, fe = x
+            left = fc > fe
+            lo2, hi2 = jnp.where(left, lo, c), jnp.where(left, e, hi)
+            new = jnp.where(left, hi2 - GOLDEN * (hi2 - lo2), lo2 + GOLDEN * (hi2 - lo2))
+            fnew = along(new)
+            c2, fc2 = jnp.where(left, new, e), jnp.where(left, fnew, fe)
+            e2, fe2 = jnp.where(left, c, new), jnp.where(left, fc, fnew)
+            return lo2, hi2, c2, e2, fc2, fe2
+
+        _, _, c, e, fc, fe = jax.lax.fori_loop(0, refine, shrink, (lo, hi, c, e, fc, fe))
+        return jnp.where(jnp.maximum(fc, fe) > f_mid, jnp.where(fc >= fe, c, e), mid)
+    # parabola through (lo, f_lo), (mid, f_mid), (hi, f_hi), kept within the bracket
+    d0, d2 = mid - lo, mid - hi
+    num = d0 * d0 * (f_mid - f_hi) - d2 * d2 * (f_mid - f_lo)
+    den = d0 * (f_mid - f_hi) - d2 * (f_mid - f_lo)
+    ok = (jnp.abs(den) > 1e-12) & (d0 > 0) & (d2 < 0)
+    u = jnp.clip(mid - 0.5 * num / jnp.where(ok, den, 1.0), lo, hi)
+    return jnp.where(ok, u, mid)
+
+
+def local_maxima_parameters(sdf_fn: SdfFn, a: jax.Array, b: jax.Array, k: int, n_samples: int,
+                            refine: int = 10, previous: jax.Array | None = None) -> jax.Array:
+    """(C, k) parameters s in [0, 1] of the k deepest local maxima of the SDF along each segment a->b (C, 3).
+
+    ``(n_samples - 1) k + 1`` samples over the whole segment (the sample points of k equal parts with
+    ``n_samples`` each), plus the ``previous`` (C, k) parameters (the slots' points of the last step) as extra
+    samples; the k largest local maxima of them, in order along the axis (``top_local_maxima``), each refined
+    over the bracket of its neighbouring samples like ``deepest_parameter``.
+
+    Why the whole axis and not k fixed parts: a rigid segment levered over a rim (the introducer's mouth) touches
+    the wall at the rim and, on the opposite side, at an end; with one slot per half both contacts fell in one
+    half whenever the rim was in the half with the end, the slot jumped between the two, and the side it left,
+    pressed by the drive, sank 0.8-1.1 mm into the wall within one 5 ms step. Why the previous points: the rim is
+    a sharp peak of the SDF along the axis (a kink) next to a valley, so 4.6 mm samples on a 37 mm segment can
+    have both its neighbours below the end sample, and then it is no sampled local maximum at all; a peak found
+    once moves by a fraction of a millimetre per step, so the last step's point is a sample next to it
+    (docs/physics.md, "Stability").
+    """
+    rep = lambda x: jnp.repeat(x, k, axis=0)
+    brackets = _local_maxima_brackets(sdf_fn, a, b, k, n_samples, previous)
+    return _refine_bracket(sdf_fn, rep(a), rep(b - a), *brackets, refine).reshape(-1, k)
+
+
+def _local_maxima_brackets(sdf_fn: SdfFn, a: jax.Array, b: jax.Array, k: int, n_samples: int,
+                           previous: jax.Array | None) -> tuple[jax.Array, ...]:
+    """``local_maxima_parameters``' samples: (lo, mid, hi, f_lo, f_mid, f_hi), each (C k,), capsule by capsule."""
+    n = (n_samples - 1) * k + 1
+    t = jnp.broadcast_to(jnp.linspace(0.0, 1.0, n, dtype=a.dtype), (a.shape[0], n))
+    if previous is not None:
+        t = jnp.sort(jnp.concatenate([t, jnp.clip(previous.astype(a.dtype), 0.0, 1.0)], axis=1), axis=1)
+    ab = b - a
+    f = sdf_fn(a[:, None, :] + t[:, :, None] * ab[:, None, :])  # (C, S)
+    idx = top_local_maxima(f, k)  # (C, k)
+    last = t.shape[1] - 1
+    lo_i, hi_i = jnp.maximum(idx - 1, 0), jnp.minimum(idx + 1, last)
+    take = lambda x, j: jnp.take_along_axis(x, j, axis=1).reshape(-1)
+    return take(t, lo_i), take(t, idx), take(t, hi_i), take(f, lo_i), take(f, idx), take(f, hi_i)
 
 
 def deepest_points(sdf_fn: SdfFn, a: jax.Array, b: jax.Array, radius: jax.Array, n_samples: int,
@@ -188,12 +297,16 @@ class SlotLayout(NamedTuple):
     """What each contact slot covers (static numpy arrays, (C,) in contact order; see ``guidewire.py``).
 
     A slot finds the deepest point of its capsule's axis over the part ``[t0, t1]`` (0: the capsule's ``a`` end,
-    1: its ``b`` end, as ``capsule_axes`` returns them). Body segments are split over two slots: a rigid segment
-    levered over a rim (the introducer's mouth) touches the wall near one end and, on the opposite side, at the
-    other; one slot per segment holds only the deeper of the two, and its normal flips between them.
+    1: its ``b`` end, as ``capsule_axes`` returns them), or, with a ``rank``, one of the capsule's deepest local
+    maxima. Body segments have two slots: a rigid segment levered over a rim (the introducer's mouth) touches the
+    wall at the rim and, on the opposite side, at an end; one slot per segment holds only the deeper of the two,
+    and its normal flips between them.
 
     geoms: capsule geom ids; t0, t1: the slot's part of the axis;
-    a_next, b_next: the capsule joined at the a / b end (-1: a free end, the tip, or the drive's segment 0).
+    a_next, b_next: the capsule joined at the a / b end (-1: a free end, the tip, or the drive's segment 0);
+    rank: None, or per slot -1 (the deepest point of [t0, t1]) or r >= 0: the slot holds the (r + 1)-th deepest
+      local maximum of its whole capsule's axis among the capsule's k slots (``local_maxima_parameters``; the
+      capsule's slots then have t0 = 0, t1 = 1 and ranks 0 .. k - 1). ``GuidewireConfig.contact_slot_split``.
     """
 
     geoms: np.ndarray
@@ -201,6 +314,75 @@ class SlotLayout(NamedTuple):
     t1: np.ndarray
     a_next: np.ndarray
     b_next: np.ndarray
+    rank: np.ndarray | None = None
+
+
+def slot_parameters(sdf_fn: SdfFn, a: jax.Array, b: jax.Array, layout: SlotLayout, n_samples: int,
+                    refine: int, previous: jax.Array | None = None) -> jax.Array:
+    """(C,) parameter along each slot's capsule axis a->b (C, 3) of the slot's contact point (``SlotLayout``).
+
+    ``previous`` (C,): the slots' parameters of the last step, extra samples for the ranked slots (None: none).
+    """
+    t0 = jnp.asarray(layout.t0, a.dtype)
+    t1 = jnp.asarray(layout.t1, a.dtype)
+    ab = b - a
+    rank = np.full(len(layout.geoms), -1) if layout.rank is None else np.asarray(layout.rank)
+    geoms = np.asarray(layout.geoms)
+    part = np.nonzero(rank < 0)[0]
+    a2, b2 = a[part] + t0[part, None] * ab[part], a[part] + t1[part, None] * ab[part]
+    s = jnp.zeros(len(layout.geoms), a.dtype)
+    if refine == 0 or not np.any(rank >= 0):  # no ranked slots (or the parabola): each part on its own
+        if part.size:
+            u = deepest_parameter(sdf_fn, a2, b2, n_samples, refine)
+            s = s.at[part].set(t0[part] + u * (t1[part] - t0[part]))
+        if refine == 0 and np.any(rank >= 0):
+            s = _ranked_parameters(sdf_fn, a, b, geoms, rank, n_samples, 0, previous, s)
+        return s
+    # one golden-section search for every slot (a loop per kind of slot costs more than the searches on CPU)
+    starts, axes, brackets, slots = [], [], [], []
+    if part.size:
+        tt = jnp.linspace(0.0, 1.0, n_samples, dtype=a.dtype)
+        f = sdf_fn(a2[:, None, :] + tt[None, :, None] * (b2 - a2)[:, None, :])
+        i = jnp.argmax(f, axis=1)
+        last = max(n_samples - 1, 1)
+        lo_i, hi_i = jnp.maximum(i - 1, 0), jnp.minimum(i + 1, n_samples - 1)
+        fi = jnp.take_along_axis(f, i[:, None], axis=1)[:, 0]
+        brackets.append((lo_i / last, i / last, hi_i / last, fi, fi, fi))  # f_lo, f_hi: only the parabola's
+        starts.append(a2), axes.append(b2 - a2), slots.append(part)
+    for caps, k, ids in _ranked_groups(geoms, rank):
+        first = np.array([ids[gi * k] for gi in range(len(caps))])  # one slot per capsule: its axis
+        prev = None if previous is None else previous[ids].reshape(len(caps), k)
+        brackets.append(_local_maxima_brackets(sdf_fn, a[first], b[first], k, n_samples, prev))
+        starts.append(jnp.repeat(a[first], k, axis=0)), axes.append(jnp.repeat(ab[first], k, axis=0))
+        block = ids.reshape(len(caps), k)  # pick r of capsule gi goes to its slot of rank r
+        slots.append(np.take_along_axis(block, np.argsort(rank[block], axis=1), axis=1).reshape(-1))
+    cat = lambda xs: jnp.concatenate(xs, axis=0)
+    u = _refine_bracket(sdf_fn, cat(starts), cat(axes), *(cat([bk[j] for bk in brackets]) for j in range(6)),
+                        refine)
+    order = np.concatenate(slots)
+    is_part = rank[order] < 0  # a part's parameter maps back onto the whole axis
+    return s.at[order].set(np.where(is_part, layout.t0[order], 0.0).astype(a.dtype)
+                           + u * np.where(is_part, layout.t1[order] - layout.t0[order], 1.0).astype(a.dtype))
+
+
+def _ranked_groups(geoms: np.ndarray, rank: np.ndarray):
+    """Static groups of ranked slots: (capsule geoms, k, slot ids capsule by capsule), by k slots per capsule."""
+    ranked = np.nonzero(rank >= 0)[0]
+    counts = {int(g): int(np.sum(geoms[ranked] == g)) for g in np.unique(geoms[ranked])}
+    for k in sorted(set(counts.values())):
+        caps = [g for g in counts if counts[g] == k]
+        yield caps, k, np.concatenate([ranked[geoms[ranked] == g] for g in caps])
+
+
+def _ranked_parameters(sdf_fn, a, b, geoms, rank, n_samples, refine, previous, s):
+    """``slot_parameters`` of the ranked slots, one ``local_maxima_parameters`` per group (the parabola's path)."""
+    for caps, k, ids in _ranked_groups(geoms, rank):
+        first = np.array([ids[gi * k] for gi in range(len(caps))])
+        prev = None if previous is None else previous[ids].reshape(len(caps), k)
+        par = local_maxima_parameters(sdf_fn, a[first], b[first], k, n_samples, refine, prev)  # (G, k)
+        rows = np.repeat(np.arange(len(caps)), k)
+        s = s.at[ids].set(par[rows, rank[ids]])
+    return s
 
 
 def slot_points(m: mjx.Model, d: mjx.Data, sdf_fn: SdfFn, layout: SlotLayout, n_samples: int,
@@ -212,16 +394,23 @@ def slot_points(m: mjx.Model, d: mjx.Data, sdf_fn: SdfFn, layout: SlotLayout, n_
     """
     a, b, r = capsule_axes(d, layout.geoms, m)
     ab = b - a
-    a2 = a + jnp.asarray(layout.t0, a.dtype)[:, None] * ab
-    b2 = a + jnp.asarray(layout.t1, a.dtype)[:, None] * ab
-    s = layout.t0 + deepest_parameter(sdf_fn, a2, b2, n_samples, refine) * (layout.t1 - layout.t0)
+    s = slot_parameters(sdf_fn, a, b, layout, n_samples, refine, remembered_parameters(d, layout))
     axis = d.geom_xmat[layout.geoms][:, :, 2]
     a_axis = d.geom_xmat[np.maximum(layout.a_next, 0)][:, :, 2]
     b_axis = d.geom_xmat[np.maximum(layout.b_next, 0)][:, :, 2]
     at_a, at_b = s <= 1e-6, s >= 1.0 - 1e-6
     tangent = jnp.where(at_a[:, None], axis + a_axis, jnp.where(at_b[:, None], axis + b_axis, axis))
     free = (at_a & (layout.a_next < 0)) | (at_b & (layout.b_next < 0))
-    return point_contacts(sdf_fn, a + s[:, None] * ab, r, tangent, ~free)
+    return point_contacts(sdf_fn, a + s[:, None] * ab, r, tangent, ~free)._replace(parameter=s)
+
+
+def remembered_parameters(d: mjx.Data, layout: SlotLayout) -> jax.Array | None:
+    """(C,) the slots' axis parameters of the last step, kept in ``d.userdata`` (``write_sdf_contacts`` stores
+    them; the MJCF sizes ``nuserdata``); None where the layout has no ranked slots or the data no room."""
+    c = len(layout.geoms)
+    if layout.rank is None or not np.any(np.asarray(layout.rank) >= 0) or d.userdata.shape[-1] < c:
+        return None
+    return d.userdata[..., :c]
 
 
 def write_sdf_contacts(m: mjx.Model, d: mjx.Data, sdf_fn: SdfFn, layout: SlotLayout, n_samples: int,
@@ -237,9 +426,12 @@ def write_sdf_contacts(m: mjx.Model, d: mjx.Data, sdf_fn: SdfFn, layout: SlotLay
       layout: what each slot is (``SlotLayout``, static).
       n_samples, refine: points per capsule axis and golden-section iterations (``deepest_points``).
     Returns:
-      the data with contacts replaced, the contact points (C = ncon, in slot order) and the pairs' margins (C,) mm.
+      the data with contacts replaced (and the slots' axis parameters in ``userdata`` where the layout has ranked
+      slots), the contact points (C = ncon, in slot order) and the pairs' margins (C,) mm.
     """
     deep = slot_points(m, d, sdf_fn, layout, n_samples, refine)
+    if remembered_parameters(d, layout) is not None:  # the next step's extra samples (``local_maxima_parameters``)
+        d = d.replace(userdata=d.userdata.at[..., :len(layout.geoms)].set(deep.parameter.astype(d.userdata.dtype)))
     r = deep.penetration - deep.sdf  # the slot's radius
     # midpoint between the wall point (p - sdf * g) and the capsule surface point (p + r * g), g = -normal
     pos = deep.axis_point - deep.normal * (0.5 * (r - deep.sdf))[:, None]

@@ -140,10 +140,16 @@ class GuidewireConfig:
       contact_samples: points sampled along each capsule's axis to find its deepest point against the SDF.
       contact_refine: golden-section iterations refining that point (0: a parabola through the best samples,
         which misses the kink of the SDF at a lip, such as the introducer's mouth; ``contact.deepest_points``).
-      body_contact_slots / tip_contact_slots: contact slots per body / tip segment, each the deepest point of
-        an equal part of the segment's axis. A rigid body segment levered over a rim (the introducer's mouth)
-        touches the wall near one end and, on the opposite side, at the other; one slot holds only the deeper
-        of the two (docs/physics.md, "Stability"). Segment 0 has none: the drive keeps it on the introducer axis.
+      body_contact_slots / tip_contact_slots: contact slots per body / tip segment (``contact_slot_split``
+        says where each sits). A rigid body segment levered over a rim (the introducer's mouth) touches the wall
+        at the rim and, on the opposite side, at an end; one slot holds only the deeper of the two (docs/physics.md,
+        "Stability"). Segment 0 has none: the drive keeps it on the introducer axis.
+      contact_slot_split: how a segment's several slots share its axis. "maxima" (default): the k slots hold the
+        k deepest local maxima of the SDF along the whole axis, one each, from (contact_samples - 1) k + 1 samples
+        plus the slots' points of the last step (kept in mjData.userdata; ``contact.local_maxima_parameters``).
+        "parts": each slot holds the deepest point of an equal part of the axis (the earlier design); with two
+        parts, a lever whose rim and end contacts both fell in one half lost one of them from step to step and
+        sank up to 1.1 mm into the wall at the introducer's mouth (docs/physics.md).
       wall_contact: False builds the wire without contact pairs (free space; benchmarks without contact).
     gravity_mm_s2: gravity [mm/s^2]; zero by default: in blood the wire's net weight (~1e4 uN for 250 mm) is
       small against its bending and wall forces (~1e5-1e6 uN), and the anatomy frame's "down" is not fixed.
@@ -188,6 +194,7 @@ class GuidewireConfig:
     contact_refine: int = 10
     body_contact_slots: int = 2
     tip_contact_slots: int = 1
+    contact_slot_split: str = "maxima"
     wall_contact: bool = True
     gravity_mm_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
@@ -242,6 +249,9 @@ class GuidewireConfig:
         if self.body_contact_slots < 1 or self.tip_contact_slots < 1:
             bad("body_contact_slots/tip_contact_slots", (self.body_contact_slots, self.tip_contact_slots),
                 "need >= 1 slot per segment")
+        if self.contact_slot_split not in ("maxima", "parts"):
+            bad("contact_slot_split", self.contact_slot_split, 'use "maxima" (the deepest local maxima of the axis) '
+                'or "parts" (the deepest point of each equal part)')
         if self.contact_refine < 0:
             bad("contact_refine", self.contact_refine, "must be >= 0 (0: parabolic refinement)")
         if self.condim == 3 and not self.friction >= MIN_FRICTION:
@@ -399,7 +409,9 @@ def build_mjcf(config: GuidewireConfig, insertion_point: Sequence[float] = (0.0,
     w(f'  <option timestep="{c.timestep_s:.9g}" integrator="{c.integrator}" jacobian="dense" cone="pyramidal" '
       f'solver="Newton" iterations="{c.solver_iterations}" ls_iterations="{c.ls_iterations}" '
       f'gravity="{_f(c.gravity_mm_s2)}"/>')
-    w('  <size memory="1M"/>')
+    # userdata: each contact slot's point along its capsule from the last step (endojax.sim.contact)
+    n_slots = ((c.n_body - 1) * c.body_contact_slots + c.n_tip * c.tip_contact_slots) if c.wall_contact else 0
+    w(f'  <size memory="1M" nuserdata="{n_slots}"/>')
     w('  <visual><global offwidth="800" offheight="600"/><map znear="0.001"/></visual>')
     w('  <default>')
     w(f'    <geom contype="0" conaffinity="0" density="{c.density_g_mm3:.9g}" rgba="0.75 0.75 0.8 1"/>')

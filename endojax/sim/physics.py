@@ -369,12 +369,15 @@ def make_physics(config: gw.GuidewireConfig = gw.GuidewireConfig(), sdf_fn: Opti
                       < 1e-3 * np.asarray(mj_model.geom_size[slot_geoms, 1]) + 1e-6)
         prev = np.array([cap.get(i - 1, -1) for i in seg])
         nxt = np.array([cap.get(i + 1, -1) for i in seg])
-        t0, t1 = np.zeros(len(seg)), np.ones(len(seg))
+        t0, t1, rank = np.zeros(len(seg)), np.ones(len(seg)), np.full(len(seg), -1)
         for g in np.unique(slot_geoms):
             k = np.nonzero(slot_geoms == g)[0]
-            t0[k], t1[k] = np.arange(len(k)) / len(k), np.arange(1, len(k) + 1) / len(k)
+            if len(k) > 1 and config.contact_slot_split == "maxima":  # the k deepest local maxima of the axis
+                rank[k] = np.arange(len(k))
+            else:  # k equal parts of the axis
+                t0[k], t1[k] = np.arange(len(k)) / len(k), np.arange(1, len(k) + 1) / len(k)
         layout = contact_lib.SlotLayout(slot_geoms, t0, t1, np.where(a_proximal, prev, nxt),
-                                        np.where(a_proximal, nxt, prev))
+                                        np.where(a_proximal, nxt, prev), rank)
         dim = np.asarray(d0._impl.contact.dim)
         adr = np.asarray(d0._impl.contact.efc_address)
         if not np.all(dim == dim[0]) or dim[0] not in (1, 3):
