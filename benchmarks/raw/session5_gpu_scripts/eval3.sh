@@ -1,5 +1,5 @@
 #!/bin/bash
-# Prepared in session 5 (2026-12-13) for the device tool; NEVER RAN: no GPU was lent that session.
+# Prepared in sessions 5-6 (2026-12-13) for the device tool; NEVER RAN: no GPU was lent in either session.
 # Run from the repository root with a 'git archive HEAD endojax experiments assets pyproject.toml benchmarks/nmpc_ipopt_reference.json' copy in gpu_src/ and carry [.whl].
 # Issue 6 full runs, call C: the three experiments concurrently from the trained runs.
 set -u

@@ -1,5 +1,5 @@
 #!/bin/bash
-# Prepared in session 5 (2026-12-13) for the device tool; NEVER RAN: no GPU was lent that session.
+# Prepared in sessions 5-6 (2026-12-13) for the device tool; NEVER RAN: no GPU was lent in either session.
 # Run from the repository root with a 'git archive HEAD endojax experiments assets pyproject.toml benchmarks/nmpc_ipopt_reference.json' copy in gpu_src/ and carry [.whl].
 # Issue 6 full runs, call A/B: train (or resume) SAC and DDPG concurrently on one GPU.
 set -u
@@ -24,8 +24,9 @@ for a in sac ddpg; do
 done
 # Export each run's latest checkpoint (finished or not) and send the policies back (small; the replay is not).
 for a in sac ddpg; do
-  [ -f $ROOT/runs/experiments/full/$a/policy/policy.json ] || timeout 120 python3 -c "from endojax.evaluation import load_policy_params as l; l('$ROOT/runs/experiments/full/$a', export_dir='$ROOT/runs/experiments/full/$a/policy')" 2>&1 | tail -2
-  mkdir -p $OUT/r/policies/$a && cp -r $ROOT/runs/experiments/full/$a/policy $OUT/r/policies/$a/
+  ( [ -f $ROOT/runs/experiments/full/$a/policy/policy.json ] || timeout 50 python3 -c "from endojax.evaluation import load_policy_params as l; l('$ROOT/runs/experiments/full/$a', export_dir='$ROOT/runs/experiments/full/$a/policy')" 2>&1 | tail -2
+    mkdir -p $OUT/r/policies/$a && cp -r $ROOT/runs/experiments/full/$a/policy $OUT/r/policies/$a/ ) &
 done
+wait
 du -sh $OUT/r/policies/*; ls -la $ROOT/runs/experiments/full/*/
 cat $OUT/r/gpu.txt
