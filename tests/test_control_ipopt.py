@@ -18,8 +18,9 @@ pytest.importorskip("casadi")
 from endojax.control import nmpc  # noqa: E402
 
 _BENCH = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "bench_nmpc.py"
-# The fast configuration on 40 problems: at least 85% within 5% (measured 87.5% here; the misses are lambda = 0
-# problems, where the accurate configuration cold also misses 4 of these 40).
+# The fast configuration on 40 problems: at least 85% within 5% (measured 87.5% once, 90% on 2026-12-13 with 2 and
+# with 3 iterations per AL round alike; the misses are lambda = 0 problems, where the accurate configuration cold
+# also misses 4 of these 40).
 FAST_WITHIN_5PCT = 0.85
 
 

@@ -44,7 +44,7 @@ Solver (fixed work, so it jits, vmaps and differentiates; ``method="newton"``, t
 * warm start: :func:`shift` drops the executed u_0 and shifts controls and multipliers.
 
 Two named settings (:func:`named_config`): ``NMPCConfig.accurate()`` (the default: 4 starts x 64
-iterations, for cold solves) and ``NMPCConfig.fast()`` (1 start x 10 iterations, for consecutive
+iterations, for cold solves) and ``NMPCConfig.fast()`` (1 start x 15 iterations, for consecutive
 warm-started solves along a rollout). The code is written for few XLA ops (see the projected
 Newton section below): on CPU a solve of this size costs about a kernel launch per op.
 
@@ -211,7 +211,9 @@ class NMPCConfig:
 # polish_iterations=1: the feasible polish costs ~0.2 ms per iteration of a batch-1 fast solve on the
 # 2-core Xeon (under vmap both lax.cond branches run); one keeps a cold fast solve near the wall from
 # braking at lambda = 1 (docs/nmpc.md).
-FAST_SETTINGS = dict(starts=(), homotopy_rounds=0, outer_iterations=5, inner_iterations=2, polish_iterations=1)
+# inner_iterations=3 (15 iterations): warm-sequence p95 gap 3.3% against 5.9% with 2 (10 iterations), for
+# about 25% more time per solve (A/B in one bench_nmpc run, 2-core Xeon, 2026-12-13; docs/nmpc.md).
+FAST_SETTINGS = dict(starts=(), homotopy_rounds=0, outer_iterations=5, inner_iterations=3, polish_iterations=1)
 
 
 def default_config(**overrides) -> NMPCConfig:

@@ -83,7 +83,7 @@ def refine(
       act: ``act(obs, carry) -> (u_RL, carry)`` with ``u_RL`` of shape (..., 2) in mm/s, rad/s.
       config: NMPC settings (lambda_mpc, horizon, limits, iterations); default
         :func:`~endojax.control.nmpc.default_config` (the accurate settings). Along a rollout, where
-        every solve after the first is warm-started, ``NMPCConfig.fast()`` is about 20x cheaper
+        every solve after the first is warm-started, ``NMPCConfig.fast()`` is about 14x cheaper
         (docs/nmpc.md has both measured against IPOPT).
       weights: optional :class:`~endojax.control.nmpc.CostWeights` overriding the config's.
 
