@@ -108,29 +108,9 @@ def _refine_sample(sdf_fn: SdfFn, a: jax.Array, ab: jax.Array, f: jax.Array, i: 
     n_samples = f.shape[1]
     last = max(n_samples - 1, 1)
     if refine > 0 and n_samples >= 2:
-        along = lambda s: sdf_fn(a + s[:, None] * ab)  # (C,) -> (C,)
-        lo = jnp.maximum(i - 1, 0) / last
-        hi = jnp.minimum(i + 1, n_samples - 1) / last
-        c = hi - GOLDEN * (hi - lo)
-        e = lo + GOLDEN * (hi - lo)
-        fc, fe = along(c), along(e)
-
-        def shrink(_, x):
-            lo, hi, c, e, fc, fe = x
-            left = fc > fe  # the maximum lies in [lo, e]: drop (e, hi]
-            lo2, hi2 = jnp.where(left, lo, c), jnp.where(left, e, hi)
-            new = jnp.where(left, hi2 - GOLDEN * (hi2 - lo2), lo2 + GOLDEN * (hi2 - lo2))
-            fnew = along(new)
-            c2, fc2 = jnp.where(left, new, e), jnp.where(left, fnew, fe)
-            e2, fe2 = jnp.where(left, c, new), jnp.where(left, fc, fnew)
-            return lo2, hi2, c2, e2, fc2, fe2
-
-        # a loop, not unrolled: keeps the compiled program small (compile time is a budget, docs/physics.md)
-        _, _, c, e, fc, fe = jax.lax.fori_loop(0, refine, shrink, (lo, hi, c, e, fc, fe))
-        # the best of the sample and the two final interior points (a maximum at a bracket end stays a sample)
         fi = jnp.take_along_axis(f, i[:, None], axis=1)[:, 0]
-        s = jnp.where(fc >= fe, c, e)
-        return jnp.where(jnp.maximum(fc, fe) > fi, s, i / last)
+        lo, hi = jnp.maximum(i - 1, 0) / last, jnp.minimum(i + 1, n_samples - 1) / last
+        return _refine_bracket(sdf_fn, a, ab, lo, i / last, hi, fi, fi, fi, refine)  # (f_lo, f_hi: the parabola's)
     if n_samples >= 3:
         c = jnp.clip(i, 1, n_samples - 2)
         fm, f0, fp = (jnp.take_along_axis(f, (c + o)[:, None], axis=1)[:, 0] for o in (-1, 0, 1))
@@ -180,7 +160,7 @@ def _refine_bracket(sdf_fn: SdfFn, a: jax.Array, ab: jax.Array, lo: jax.Array, m
 
         def shrink(_, x):
             lo, hi, c, e, fc, fe = x
-            left = fc > fe
+            left = fc > fe  # the maximum lies in [lo, e]: drop (e, hi]
             lo2, hi2 = jnp.where(left, lo, c), jnp.where(left, e, hi)
             new = jnp.where(left, hi2 - GOLDEN * (hi2 - lo2), lo2 + GOLDEN * (hi2 - lo2))
             fnew = along(new)
@@ -188,7 +168,9 @@ def _refine_bracket(sdf_fn: SdfFn, a: jax.Array, ab: jax.Array, lo: jax.Array, m
             e2, fe2 = jnp.where(left, c, new), jnp.where(left, fc, fnew)
             return lo2, hi2, c2, e2, fc2, fe2
 
+        # a loop, not unrolled: keeps the compiled program small (compile time is a budget, docs/physics.md)
         _, _, c, e, fc, fe = jax.lax.fori_loop(0, refine, shrink, (lo, hi, c, e, fc, fe))
+        # the best of the sample and the two final interior points (a maximum at a bracket end stays a sample)
         return jnp.where(jnp.maximum(fc, fe) > f_mid, jnp.where(fc >= fe, c, e), mid)
     # parabola through (lo, f_lo), (mid, f_mid), (hi, f_hi), kept within the bracket
     d0, d2 = mid - lo, mid - hi
