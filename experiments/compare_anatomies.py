@@ -216,7 +216,7 @@ def _markdown(r: dict) -> str:
              f"deterministic policies; ours = SAC + NMPC at lambda = {r['lambda_mpc']}. Hardware: {hw['device']} "
              f"({hw['cpu']}, {hw['cpu_count']} cores), jax {hw['jax']}; wall clock {r['wall_clock_s']:.0f} s. "
              f"Policies: SAC `{r['policies']['sac']['source']}`, DDPG `{r['policies']['ddpg']['source']}`.", ""]
-    if r.get("status", "complete") != "complete":
+    if r["status"] != "complete":
         lines += [f"**Status: {r['status']}.**", ""]
     lines += table_lines(r["table"]) + ["", "Aggregated:", ""] + agg_lines(r["aggregate"])
     if r["generalisation"] is not None:

@@ -331,12 +331,11 @@ def slot_parameters(sdf_fn: SdfFn, a: jax.Array, b: jax.Array, layout: SlotLayou
         fi = jnp.take_along_axis(f, i[:, None], axis=1)[:, 0]
         brackets.append((lo_i / last, i / last, hi_i / last, fi, fi, fi))  # f_lo, f_hi: only the parabola's
         starts.append(a2), axes.append(b2 - a2), slots.append(part)
-    for caps, k, ids in _ranked_groups(geoms, rank):
-        first = np.array([ids[gi * k] for gi in range(len(caps))])  # one slot per capsule: its axis
-        prev = None if previous is None else previous[ids].reshape(len(caps), k)
+    for first, k, ids in _ranked_groups(geoms, rank):
+        prev = None if previous is None else previous[ids].reshape(len(first), k)
         brackets.append(_local_maxima_brackets(sdf_fn, a[first], b[first], k, n_samples, prev))
         starts.append(jnp.repeat(a[first], k, axis=0)), axes.append(jnp.repeat(ab[first], k, axis=0))
-        block = ids.reshape(len(caps), k)  # pick r of capsule gi goes to its slot of rank r
+        block = ids.reshape(len(first), k)  # pick r of capsule gi goes to its slot of rank r
         slots.append(np.take_along_axis(block, np.argsort(rank[block], axis=1), axis=1).reshape(-1))
     cat = lambda xs: jnp.concatenate(xs, axis=0)
     u = _refine_bracket(sdf_fn, cat(starts), cat(axes), *(cat([bk[j] for bk in brackets]) for j in range(6)),
@@ -348,21 +347,22 @@ def slot_parameters(sdf_fn: SdfFn, a: jax.Array, b: jax.Array, layout: SlotLayou
 
 
 def _ranked_groups(geoms: np.ndarray, rank: np.ndarray):
-    """Static groups of ranked slots: (capsule geoms, k, slot ids capsule by capsule), by k slots per capsule."""
+    """Static groups of ranked slots by k slots per capsule: (each capsule's first slot id, whose axis is the
+    capsule's, k, the group's slot ids capsule by capsule)."""
     ranked = np.nonzero(rank >= 0)[0]
     counts = {int(g): int(np.sum(geoms[ranked] == g)) for g in np.unique(geoms[ranked])}
     for k in sorted(set(counts.values())):
         caps = [g for g in counts if counts[g] == k]
-        yield caps, k, np.concatenate([ranked[geoms[ranked] == g] for g in caps])
+        ids = np.concatenate([ranked[geoms[ranked] == g] for g in caps])
+        yield ids[::k], k, ids
 
 
 def _ranked_parameters(sdf_fn, a, b, geoms, rank, n_samples, refine, previous, s):
     """``slot_parameters`` of the ranked slots, one ``local_maxima_parameters`` per group (the parabola's path)."""
-    for caps, k, ids in _ranked_groups(geoms, rank):
-        first = np.array([ids[gi * k] for gi in range(len(caps))])
-        prev = None if previous is None else previous[ids].reshape(len(caps), k)
+    for first, k, ids in _ranked_groups(geoms, rank):
+        prev = None if previous is None else previous[ids].reshape(len(first), k)
         par = local_maxima_parameters(sdf_fn, a[first], b[first], k, n_samples, refine, prev)  # (G, k)
-        rows = np.repeat(np.arange(len(caps)), k)
+        rows = np.repeat(np.arange(len(first)), k)
         s = s.at[ids].set(par[rows, rank[ids]])
     return s
 
