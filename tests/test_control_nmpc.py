@@ -419,3 +419,23 @@ def test_refined_action_depends_on_lambda_near_the_tube_boundary(offset_mm):
     assert float(jnp.max(jnp.abs(u1 - u2))) > 5e-3
     assert float(jnp.max(jnp.abs(p1 - p2))) > 1e-1
     assert float(cost(p2, x0, u_rl, xr, 1.0)) < float(cost(p1, x0, u_rl, xr, 1.0))
+
+
+def test_every_matrix_product_of_a_solve_is_traced_at_full_precision():
+    # GPUs default to TF32 for float32 products, which misplaces a tip ~50 mm out by ~0.02 mm (ten times
+    # the d_C tolerance); the lowered program must ask for HIGHEST on every dot, gradients included.
+    cfg = nmpc.NMPCConfig.fast(horizon=8)
+    x0 = jnp.asarray([0.0, 0.5, 10.0, 0.0, 0.2], jnp.float32)
+    u_rl = jnp.asarray([20.0, 0.5], jnp.float32)
+    path = jnp.stack([jnp.linspace(0.0, 60.0, 12), jnp.zeros(12)], axis=1).astype(jnp.float32)
+    x_ref = K.reference_trajectory(x0, path, cfg.horizon, cfg.dt_s, cfg.v_ref_mm_s)
+    programs = {
+        "solve": jax.jit(lambda u: nmpc.solve(cfg, x0, u, x_ref, path).u).lower(u_rl),
+        "grad of solve": jax.jit(jax.grad(lambda u: nmpc.solve(cfg, x0, u, x_ref, path).u[0, 0])).lower(u_rl),
+        "objective": jax.jit(lambda u: nmpc.objective(cfg, u, x0, u_rl, x_ref)[0]).lower(jnp.zeros((8, 2), jnp.float32)),
+    }
+    for name, lowered in programs.items():
+        dots = [line for line in lowered.as_text().splitlines() if "dot_general" in line]
+        assert dots, name
+        low = [line.strip()[:160] for line in dots if "precision = [HIGHEST, HIGHEST]" not in line]
+        assert not low, f"{name}: {len(low)} of {len(dots)} products below full precision, e.g. {low[0]}"

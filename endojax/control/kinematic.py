@@ -24,6 +24,7 @@ harmless everywhere here).
 
 from __future__ import annotations
 
+import functools
 import os
 from typing import NamedTuple
 
@@ -42,6 +43,24 @@ def _matvec_rollout() -> bool:
     if mode in ("matvec", "broadcast"):
         return mode == "matvec"
     return jax.default_backend() == "cpu"
+
+
+def full_precision(fn):
+    """Trace ``fn``'s matrix products at full float32 precision (``jax.default_matmul_precision("highest")``).
+
+    GPUs multiply float32 matrices in TF32 by default (a 10-bit mantissa): a rollout's constant
+    matrices then misplace a tip ~50 mm from its start by ~0.02 mm, ten times the d_C tolerance of
+    2e-3 mm (accurate solves violated it on 12 of 200 instances on an H100, 2026-12-13). The products
+    here are tiny (H = 20), so full precision costs little. The setting is read as the products are
+    traced, so it holds under jit, vmap and grad; on CPU it changes nothing.
+    """
+
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        with jax.default_matmul_precision("highest"):
+            return fn(*args, **kwargs)
+
+    return wrapped
 
 
 # Guards divisions by squared segment lengths (mm^2) for padded, zero-length segments.
@@ -125,6 +144,7 @@ def rollout_matrices(horizon: int, dt_s: float, smoothing: float) -> RolloutMatr
     return RolloutMatrices(heading, velocity, decay, position, drift)
 
 
+@full_precision
 def rollout_components(x0: jax.Array, v: jax.Array, omega: jax.Array, mats: RolloutMatrices):
     """Closed-form rollout as five (H + 1,) arrays (x, y, vx, vy, theta).
 
@@ -159,6 +179,7 @@ def rollout_components(x0: jax.Array, v: jax.Array, omega: jax.Array, mats: Roll
     return px, py, vx, vy, theta
 
 
+@full_precision
 def rollout_jacobian(x0: jax.Array, v: jax.Array, omega: jax.Array, mats: RolloutMatrices):
     """Closed-form rollout and its Jacobian with respect to the controls, in O(H^2).
 

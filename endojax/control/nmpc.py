@@ -323,6 +323,7 @@ def _state_weights(config: NMPCConfig, w: CostWeights) -> jax.Array:
     return w.lambda_mpc * per_step[:, None] * w.q[None, :]
 
 
+@kinematic.full_precision
 def objective(config: NMPCConfig, u, x0, u_rl, x_ref, weights: CostWeights | None = None):
     """The NMPC objective J(u) (no constraint terms) and the predicted states.
 
@@ -888,6 +889,7 @@ def _run_newton(config, k: _Consts, d: _Data, u, mu, lo, hi, phase="all", carry=
     return carry[0], carry[1], carry[3], carry[4]
 
 
+@kinematic.full_precision
 def solve(
     config: NMPCConfig,
     x0: jax.Array,

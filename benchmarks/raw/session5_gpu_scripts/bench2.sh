@@ -1,5 +1,6 @@
 #!/bin/bash
-# Prepared in sessions 5-6 (2026-12-13) for the device tool; NEVER RAN: no GPU was lent in either session.
+# Prepared in sessions 5-6 (2026-12-13); RAN in session 7 on an H100 (T2=110 T3=180): logs in benchmarks/raw/gpu_h100_session7_2026-12-13/.
+# The 16384+32768 env step (T2) ran past 110 s without a row; 16384 alone took 124 s in a separate call.
 # Run from the repository root with a 'git archive HEAD endojax experiments assets pyproject.toml benchmarks/nmpc_ipopt_reference.json' copy in gpu_src/ and carry [.whl].
 # Issue 5 NMPC on the GPU (solver after the rewrite) + issue 3 env at large batches + the 1e6-step stress after the
 # contact-slot fix (125-step calls: the earlier stress made 25-step calls from reset, so no episode was older than 25 steps).
