@@ -11,7 +11,9 @@ markdown are rewritten after each one, so a run stopped by `--budget-s` or a tim
 
 `--stress-env-steps N` skips the throughput table and instead runs at least N random-action env steps (the
 first batch and segment count given), counting failures (non-finite state, or a capsule more than
-`max_penetration_mm` past the wall) and recording the deepest penetration of any step that did not fail.
+`max_penetration_mm` past the wall) and recording the deepest penetration of any step that did not fail,
+with the failures binned by the episode step they happened at and by the inserted length before them, so that
+a GPU run says where to look (`failures_by_episode_step`, `failures_by_inserted_mm`: bin edges and counts).
 
 Writes <out>/env_<device>[_<tag>].json (one record per configuration: device, batch, n_segments, substeps,
 timestep_s, sdf, compile_s, env_steps_per_s, physics_steps_per_s, peak_memory_bytes, failures, ...) and .md.
@@ -27,6 +29,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from endojax.anatomy.arch import default_arch
 from endojax.env.navigation import NavigationEnv, make_env
@@ -40,11 +43,24 @@ def peak_memory_bytes() -> int:
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024  # CPU: process peak RSS
 
 
-def make_rollout(env: NavigationEnv, batch: int, steps: int):
-    """jit(rng) -> (final states, failures, episodes ended, non-finite failures, deepest ok penetration [mm]).
+# Bin edges of the stress run's failure histograms (a failure at value x counts in the bin edges[i-1] <= x < edges[i]).
+STEP_EDGES = (10, 25, 50, 75, 100, 125, 150, 200)  # episode step of the failure
+INSERTED_EDGES_MM = (25.0, 50.0, 75.0, 100.0, 150.0, 200.0, 300.0)  # inserted length before the failing step [mm]
 
-    `steps` control steps of random actions (insertion mostly forward, the hard case for the wall) with
-    automatic reset of ended episodes.
+
+def binned_counts(values: jax.Array, mask: jax.Array, edges) -> jax.Array:
+    """(len(edges) + 1,) float counts of `values` (N,) where `mask` (N,) is set, binned by `edges` (ascending):
+    bin 0 holds values below edges[0], the last bin values at or above edges[-1]."""
+    idx = jnp.searchsorted(jnp.asarray(edges, values.dtype), values, side="right")
+    return jnp.zeros((len(edges) + 1,), jnp.float32).at[idx].add(mask.astype(jnp.float32))
+
+
+def make_rollout(env: NavigationEnv, batch: int, steps: int):
+    """jit(rng) -> (final states, totals): `steps` control steps of random actions (insertion mostly forward,
+    the hard case for the wall) with automatic reset of ended episodes.
+
+    totals: failures, episodes ended, non-finite failures, the deepest penetration of a step that did not fail
+    [mm], and the failures binned by episode step (`STEP_EDGES`) and by inserted length (`INSERTED_EDGES_MM`).
     """
     reset = jax.vmap(env.reset)
     step = jax.vmap(env.step)
@@ -54,27 +70,61 @@ def make_rollout(env: NavigationEnv, batch: int, steps: int):
         state = reset(jax.random.split(k0, batch))
 
         def body(carry, _):
-            state, rng, fails, eps, nonfinite, pen = carry
+            state, rng, tot = carry
             rng, ka, kr = jax.random.split(rng, 3)
             action = jax.random.uniform(ka, (batch, 2), minval=-1.0, maxval=1.0)
             action = action.at[:, 0].set(jnp.abs(action[:, 0]) * 0.8 + 0.2)  # mostly forward
             nxt = step(state, action)
             failed = nxt.metrics["failure"]
-            fails = fails + jnp.sum(failed)
-            nonfinite = nonfinite + jnp.sum(nxt.metrics["failure_nonfinite"])
-            pen = jnp.maximum(pen, jnp.max(jnp.where(failed > 0, -jnp.inf, nxt.metrics["penetration_max_mm"])))
-            eps = eps + jnp.sum(nxt.done)
+            tot = {
+                "failures": tot["failures"] + jnp.sum(failed),
+                "episodes_ended": tot["episodes_ended"] + jnp.sum(nxt.done),
+                "failures_nonfinite": tot["failures_nonfinite"] + jnp.sum(nxt.metrics["failure_nonfinite"]),
+                "penetration_max_ok_mm": jnp.maximum(tot["penetration_max_ok_mm"], jnp.max(
+                    jnp.where(failed > 0, -jnp.inf, nxt.metrics["penetration_max_mm"]))),
+                # A failed step keeps the last good state, so inserted_mm is the length before it.
+                "by_step": tot["by_step"] + binned_counts(nxt.metrics["steps"], failed > 0, STEP_EDGES),
+                "by_inserted": tot["by_inserted"] + binned_counts(nxt.metrics["inserted_mm"], failed > 0,
+                                                                  INSERTED_EDGES_MM),
+            }
             fresh = reset(jax.random.split(kr, batch))
             done = nxt.done.astype(bool)
             nxt = jax.tree_util.tree_map(
                 lambda f, n: jnp.where(done.reshape((-1,) + (1,) * (n.ndim - 1)), f, n), fresh, nxt)
-            return (nxt, rng, fails, eps, nonfinite, pen), None
+            return (nxt, rng, tot), None
 
-        init = (state, rng, 0.0, 0.0, 0.0, -jnp.inf)
-        (state, _, fails, eps, nonfinite, pen), _ = jax.lax.scan(body, init, None, length=steps)
-        return state, fails, eps, nonfinite, pen
+        zero = jnp.zeros((), jnp.float32)
+        tot = {"failures": zero, "episodes_ended": zero, "failures_nonfinite": zero,
+               "penetration_max_ok_mm": jnp.asarray(-jnp.inf, jnp.float32),
+               "by_step": jnp.zeros((len(STEP_EDGES) + 1,), jnp.float32),
+               "by_inserted": jnp.zeros((len(INSERTED_EDGES_MM) + 1,), jnp.float32)}
+        (state, _, tot), _ = jax.lax.scan(body, (state, rng, tot), None, length=steps)
+        return state, tot
 
     return jax.jit(run)
+
+
+def _accumulate(acc: dict | None, tot: dict) -> dict:
+    """Sum one call's totals (host floats and lists) into `acc` (the deepest penetration: a maximum)."""
+    host = {k: (np.asarray(v).tolist()) for k, v in tot.items()}
+    if acc is None:
+        return host
+    out = {}
+    for k, v in host.items():
+        if k == "penetration_max_ok_mm":
+            out[k] = max(acc[k], v)
+        elif isinstance(v, list):
+            out[k] = [a + b for a, b in zip(acc[k], v)]
+        else:
+            out[k] = acc[k] + v
+    return out
+
+
+def _totals_record(acc: dict) -> dict:
+    return {"failures": acc["failures"], "failures_nonfinite": acc["failures_nonfinite"],
+            "episodes_ended": acc["episodes_ended"], "penetration_max_ok_mm": acc["penetration_max_ok_mm"],
+            "failures_by_episode_step": {"edges": list(STEP_EDGES), "counts": acc["by_step"]},
+            "failures_by_inserted_mm": {"edges": list(INSERTED_EDGES_MM), "counts": acc["by_inserted"]}}
 
 
 def _record(env: NavigationEnv, batch: int) -> dict:
@@ -90,16 +140,13 @@ def bench_one(env: NavigationEnv, batch: int, steps: int, repeats: int) -> dict:
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(compiled(jax.random.PRNGKey(1)))  # warm-up
     t0 = time.perf_counter()
-    fails = eps = nonfinite = 0.0
-    pen = float("-inf")
+    acc = None
     for r in range(repeats):
-        _, f, e, nf, p = compiled(jax.random.PRNGKey(2 + r))
-        fails, eps, nonfinite, pen = fails + float(f), eps + float(e), nonfinite + float(nf), max(pen, float(p))
+        acc = _accumulate(acc, compiled(jax.random.PRNGKey(2 + r))[1])
     wall = time.perf_counter() - t0
     env_steps = batch * steps * repeats
     return {**_record(env, batch), "compile_s": round(compile_s, 2), "env_steps_per_s": env_steps / wall,
-            "physics_steps_per_s": env_steps * env.substeps / wall, "env_steps": env_steps, "failures": fails,
-            "failures_nonfinite": nonfinite, "episodes_ended": eps, "penetration_max_ok_mm": pen,
+            "physics_steps_per_s": env_steps * env.substeps / wall, "env_steps": env_steps, **_totals_record(acc),
             "peak_memory_bytes": peak_memory_bytes()}
 
 
@@ -110,18 +157,15 @@ def stress(env: NavigationEnv, batch: int, env_steps: int, chunk: int) -> dict:
     compiled = run.lower(jax.random.PRNGKey(0)).compile()
     compile_s = time.perf_counter() - t0
     n_calls = max(1, -(-env_steps // (batch * chunk)))
-    fails = eps = nonfinite = 0.0
-    pen = float("-inf")
+    acc = None
     t0 = time.perf_counter()
     for r in range(n_calls):
-        _, f, e, nf, p = compiled(jax.random.PRNGKey(100 + r))
-        fails, eps, nonfinite, pen = fails + float(f), eps + float(e), nonfinite + float(nf), max(pen, float(p))
-        print(f"stress call {r + 1}/{n_calls}: failures so far {fails:.0f}", flush=True)
+        acc = _accumulate(acc, compiled(jax.random.PRNGKey(100 + r))[1])
+        print(f"stress call {r + 1}/{n_calls}: failures so far {acc['failures']:.0f}", flush=True)
     wall = time.perf_counter() - t0
     done = batch * chunk * n_calls
     return {**_record(env, batch), "stress": True, "compile_s": round(compile_s, 2), "env_steps": done,
-            "failures": fails, "failures_nonfinite": nonfinite, "episodes_ended": eps,
-            "penetration_max_ok_mm": pen, "wall_s": wall, "env_steps_per_s": done / wall,
+            **_totals_record(acc), "wall_s": wall, "env_steps_per_s": done / wall,
             "peak_memory_bytes": peak_memory_bytes()}
 
 
@@ -225,8 +269,21 @@ def write(records: list, out: Path, name: str, tag: str, steps: int):
                      f"{r.get('physics_steps_per_s', r['env_steps_per_s'] * r['substeps']):,.0f} | "
                      f"{r['peak_memory_bytes'] / 2**20:,.0f} | {r['env_steps']:,} | {r['failures']:.0f} | "
                      f"{r['penetration_max_ok_mm']:.2f} |" + (" (stress)" if r.get("stress") else ""))
+    for r in records:
+        if r.get("stress") and r.get("failures"):
+            lines.append("")
+            for key, label, unit in (("failures_by_episode_step", "episode step", ""),
+                                     ("failures_by_inserted_mm", "inserted length before the step", " mm")):
+                lines.append(f"Failures by {label} (batch {r['batch']}): " + histogram_text(r[key], unit) + ".")
     (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
     return out / f"{stem}.json"
+
+
+def histogram_text(hist: dict, unit: str = "") -> str:
+    """'<10: 0, 10-25: 3, ..., >=200: 1' from {"edges": [...], "counts": [...]}."""
+    e, c = hist["edges"], hist["counts"]
+    names = [f"<{e[0]:g}{unit}"] + [f"{a:g}-{b:g}{unit}" for a, b in zip(e[:-1], e[1:])] + [f">={e[-1]:g}{unit}"]
+    return ", ".join(f"{n}: {k:.0f}" for n, k in zip(names, c))
 
 
 def main(argv=None):
