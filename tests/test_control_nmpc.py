@@ -422,8 +422,8 @@ def test_refined_action_depends_on_lambda_near_the_tube_boundary(offset_mm):
 
 
 def test_every_matrix_product_of_a_solve_is_traced_at_full_precision():
-    # GPUs default to TF32 for float32 products, which misplaces a tip ~50 mm out by ~0.02 mm (ten times
-    # the d_C tolerance); the lowered program must ask for HIGHEST on every dot, gradients included.
+    # GPUs default to TF32 for float32 products, which misplaces the predicted tip by up to ~0.01 mm (five
+    # times the d_C tolerance); the lowered program must ask for HIGHEST on every dot, gradients included.
     cfg = nmpc.NMPCConfig.fast(horizon=8)
     x0 = jnp.asarray([0.0, 0.5, 10.0, 0.0, 0.2], jnp.float32)
     u_rl = jnp.asarray([20.0, 0.5], jnp.float32)

@@ -48,9 +48,10 @@ def _matvec_rollout() -> bool:
 def full_precision(fn):
     """Trace ``fn``'s matrix products at full float32 precision (``jax.default_matmul_precision("highest")``).
 
-    GPUs multiply float32 matrices in TF32 by default (a 10-bit mantissa): a rollout's constant
-    matrices then misplace a tip ~50 mm from its start by ~0.02 mm, ten times the d_C tolerance of
-    2e-3 mm (accurate solves violated it on 12 of 200 instances on an H100, 2026-12-13). The products
+    GPUs multiply float32 matrices in TF32 by default (a 10-bit mantissa): the rollout product then
+    misplaces the predicted tip by up to ~0.012 mm (emulated), five times the d_C tolerance of 2e-3 mm
+    (accurate solves violated it by up to 0.011 mm on 12 of 200 instances on an H100, 2026-12-13;
+    benchmarks/raw/nmpc_tf32_position_error_cpu_2026-12-13.txt). The products
     here are tiny (H = 20), so full precision costs little. The setting is read as the products are
     traced, so it holds under jit, vmap and grad; on CPU it changes nothing.
     """
