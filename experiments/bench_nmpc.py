@@ -604,7 +604,8 @@ def main(argv=None):
     ap.add_argument("--instances", type=int, default=200)
     ap.add_argument("--configs", type=str, default="accurate,fast",
                     help="comma list of named configurations (nmpc.named_config: accurate, fast), each optionally "
-                         "with overrides, e.g. fast:scan_unroll=10")
+                         "with overrides, e.g. fast:scan_unroll=10 or fast:line_search=(1.0,0.5) (commas inside "
+                         "parentheses belong to the value)")
     ap.add_argument("--batches", type=str, default="1,64,256", help="batch sizes to time (comma list)")
     ap.add_argument("--points", type=int, default=32, help="centreline polyline points M")
     ap.add_argument("--sequences", type=int, default=40, help="warm-started receding-horizon sequences (0: none)")
@@ -621,7 +622,7 @@ def main(argv=None):
     ap.add_argument("--out", type=str, default="benchmarks/")
     args = ap.parse_args(argv)
 
-    names = [n for n in args.configs.split(",") if n]
+    names = [n for n in re.split(r",(?![^()]*\))", args.configs) if n]
     overrides = parse_overrides(args.set)
     configs = {n: config_from_spec(n, horizon=args.horizon, **overrides) for n in names}
     problem = lambda c: {k: v for k, v in vars(c).items() if k in PROBLEM_FIELDS}  # noqa: E731

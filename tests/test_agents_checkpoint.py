@@ -203,8 +203,7 @@ def test_export_policy_cli(trained, tmp_path):
     assert load_policy(out).observation_size == 8
 
 
-def test_zero_size_leaves_round_trip(tmp_path):
-    """MJX states carry empty arrays (no constraints yet); orbax refuses them, so they are not stored."""
+def _tiny_state_class():
     from flax import struct
 
     @struct.dataclass
@@ -214,6 +213,12 @@ def test_zero_size_leaves_round_trip(tmp_path):
         w: jax.Array
         empty: jax.Array
 
+    return Tiny
+
+
+def test_zero_size_leaves_round_trip(tmp_path):
+    """MJX states carry empty arrays (no constraints yet); orbax refuses them, so they are not stored."""
+    Tiny = _tiny_state_class()
     state = Tiny(jnp.asarray(7), jnp.asarray(3), jnp.arange(4.0), jnp.zeros((0, 3)))
     path = ckpt.save_checkpoint(tmp_path, state, config=train_preset("cpu-toy"), env_info={})
     template = Tiny(jnp.asarray(0), jnp.asarray(0), jnp.zeros(4), jnp.zeros((0, 3)))
@@ -222,3 +227,18 @@ def test_zero_size_leaves_round_trip(tmp_path):
     assert restored.empty.shape == (0, 3) and int(restored.env_steps) == 7
     leaves, _ = ckpt.restore_leaves(path, (".empty",))
     assert leaves[".empty"].shape == (0, 3)
+
+
+def test_relative_run_folder_round_trip(tmp_path, monkeypatch):
+    """The main job writes to runs/<name> relative to the working directory; orbax >= 0.12.13 refuses
+    relative paths, so saving and restoring must not hand it one."""
+    Tiny = _tiny_state_class()
+    monkeypatch.chdir(tmp_path)
+    state = Tiny(jnp.asarray(5), jnp.asarray(1), jnp.arange(3.0), jnp.zeros((0, 2)))
+    path = ckpt.save_checkpoint(Path("runs") / "rel", state, config=train_preset("cpu-toy"), env_info={})
+    assert path.is_absolute() and path.is_relative_to(tmp_path) and path.is_dir()
+    relative = Path("runs") / "rel" / "checkpoints" / path.name
+    template = Tiny(jnp.asarray(0), jnp.asarray(0), jnp.zeros(3), jnp.zeros((0, 2)))
+    restored, _ = ckpt.restore_checkpoint(relative, template)
+    np.testing.assert_array_equal(np.asarray(restored.w), np.arange(3.0))
+    assert int(restored.env_steps) == 5 and ckpt.latest_checkpoint(Path("runs") / "rel").name == path.name

@@ -123,7 +123,7 @@ def save_checkpoint(
     import orbax.checkpoint as ocp
 
     env_steps = int(state.env_steps)
-    root = Path(run_dir) / "checkpoints"
+    root = Path(run_dir).absolute() / "checkpoints"  # orbax >= 0.12.13 refuses relative paths
     root.mkdir(parents=True, exist_ok=True)
     final = root / f"{_PREFIX}{env_steps:012d}"
     tmp = root / (final.name + ".tmp")
@@ -221,7 +221,7 @@ def _orbax_restore(path: Path, item: str, entries: list[dict]) -> dict:
     abstract = {e["key"]: jax.ShapeDtypeStruct(tuple(e["shape"]), np.dtype(e["dtype"])) for e in entries}
     ckptr = ocp.StandardCheckpointer()
     try:
-        return ckptr.restore(path / item, abstract)
+        return ckptr.restore(Path(path).absolute() / item, abstract)
     except Exception as e:  # tensorstore / orbax errors are long; name the item
         raise CheckpointError(f"Checkpoint {path}: could not read item {item}/: {e}") from e
     finally:
