@@ -92,11 +92,25 @@ def deepest_parameter(sdf_fn: SdfFn, a: jax.Array, b: jax.Array, n_samples: int,
       on a kink as on a smooth maximum.
     * ``refine == 0``: a parabola through the best sample and its neighbours (exact for smooth maxima only).
     """
-    t = jnp.linspace(0.0, 1.0, n_samples)
     ab = b - a
-    f = sdf_fn(a[:, None, :] + t[None, :, None] * ab[:, None, :])  # (C, S)
+    f = _sdf_along(sdf_fn, a, ab, jnp.linspace(0.0, 1.0, n_samples))  # (C, S)
     i = jnp.argmax(f, axis=1)
     return _refine_sample(sdf_fn, a, ab, f, i, refine)
+
+
+def _sdf_along(sdf_fn: SdfFn, a: jax.Array, ab: jax.Array, t: jax.Array) -> jax.Array:
+    """(C, S) SDF at the points a + t ab of segments a, ab (C, 3), for parameters t (S,) shared or (C, S)."""
+    t = jnp.broadcast_to(t, (a.shape[0],) + t.shape[-1:])
+    return sdf_fn(a[:, None, :] + t[:, :, None] * ab[:, None, :])
+
+
+def _sample_bracket(f: jax.Array, i: jax.Array) -> tuple[jax.Array, ...]:
+    """The golden-section bracket of sample ``i`` (C,) of the samples ``f`` (C, S) at linspace(0, 1, S):
+    (lo, mid, hi, f_lo, f_mid, f_hi) for ``_refine_bracket`` (f_lo and f_hi, only the parabola's, are f_mid)."""
+    n_samples = f.shape[1]
+    last = max(n_samples - 1, 1)
+    fi = jnp.take_along_axis(f, i[:, None], axis=1)[:, 0]
+    return jnp.maximum(i - 1, 0) / last, i / last, jnp.minimum(i + 1, n_samples - 1) / last, fi, fi, fi
 
 
 def _refine_sample(sdf_fn: SdfFn, a: jax.Array, ab: jax.Array, f: jax.Array, i: jax.Array, refine: int) -> jax.Array:
@@ -108,9 +122,7 @@ def _refine_sample(sdf_fn: SdfFn, a: jax.Array, ab: jax.Array, f: jax.Array, i: 
     n_samples = f.shape[1]
     last = max(n_samples - 1, 1)
     if refine > 0 and n_samples >= 2:
-        fi = jnp.take_along_axis(f, i[:, None], axis=1)[:, 0]
-        lo, hi = jnp.maximum(i - 1, 0) / last, jnp.minimum(i + 1, n_samples - 1) / last
-        return _refine_bracket(sdf_fn, a, ab, lo, i / last, hi, fi, fi, fi, refine)  # (f_lo, f_hi: the parabola's)
+        return _refine_bracket(sdf_fn, a, ab, *_sample_bracket(f, i), refine)
     if n_samples >= 3:
         c = jnp.clip(i, 1, n_samples - 2)
         fm, f0, fp = (jnp.take_along_axis(f, (c + o)[:, None], axis=1)[:, 0] for o in (-1, 0, 1))
@@ -212,7 +224,7 @@ def _local_maxima_brackets(sdf_fn: SdfFn, a: jax.Array, b: jax.Array, k: int, n_
     if previous is not None:
         t = jnp.sort(jnp.concatenate([t, jnp.clip(previous.astype(a.dtype), 0.0, 1.0)], axis=1), axis=1)
     ab = b - a
-    f = sdf_fn(a[:, None, :] + t[:, :, None] * ab[:, None, :])  # (C, S)
+    f = _sdf_along(sdf_fn, a, ab, t)  # (C, S)
     idx = top_local_maxima(f, k)  # (C, k)
     last = t.shape[1] - 1
     lo_i, hi_i = jnp.maximum(idx - 1, 0), jnp.minimum(idx + 1, last)
@@ -323,13 +335,8 @@ def slot_parameters(sdf_fn: SdfFn, a: jax.Array, b: jax.Array, layout: SlotLayou
     # one golden-section search for every slot (a loop per kind of slot costs more than the searches on CPU)
     starts, axes, brackets, slots = [], [], [], []
     if part.size:
-        tt = jnp.linspace(0.0, 1.0, n_samples, dtype=a.dtype)
-        f = sdf_fn(a2[:, None, :] + tt[None, :, None] * (b2 - a2)[:, None, :])
-        i = jnp.argmax(f, axis=1)
-        last = max(n_samples - 1, 1)
-        lo_i, hi_i = jnp.maximum(i - 1, 0), jnp.minimum(i + 1, n_samples - 1)
-        fi = jnp.take_along_axis(f, i[:, None], axis=1)[:, 0]
-        brackets.append((lo_i / last, i / last, hi_i / last, fi, fi, fi))  # f_lo, f_hi: only the parabola's
+        f = _sdf_along(sdf_fn, a2, b2 - a2, jnp.linspace(0.0, 1.0, n_samples, dtype=a.dtype))
+        brackets.append(_sample_bracket(f, jnp.argmax(f, axis=1)))
         starts.append(a2), axes.append(b2 - a2), slots.append(part)
     for first, k, ids in _ranked_groups(geoms, rank):
         prev = None if previous is None else previous[ids].reshape(len(first), k)
