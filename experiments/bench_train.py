@@ -4,11 +4,17 @@ throughput of the whole training loop against the environment alone.
     python experiments/bench_train.py --preset cpu-toy --out benchmarks/
     python experiments/bench_train.py --preset gpu-toy --max-wall-s 600 --out benchmarks/
 
+    python experiments/bench_train.py --preset gpu-toy --seed-scaling 1,2,4 --out benchmarks/
+
 Writes `train_<preset>_<device>.json`, `.md` and `.png` (the learning curve) into --out. The JSON has `device`, `task`,
 `wall_clock_s` (compilation included), `env_steps`, `success_rate` (final deterministic
 evaluation), `eval_episodes`, `curve` (one point per evaluation), `train_env_steps_per_s`
 (steady state, per chunk, median), `env_only_env_steps_per_s` (the same number of
 environments stepped with random actions under jit, no agent), and `compile_s`.
+
+`--seed-scaling 1,2,4` measures instead what a population of S seeds in one vmapped program
+(`endojax.agents.seeds`) costs: per S, the compile and the steady-state chunk time, and the env
+steps per second summed over the seeds (`train_seeds_<preset>_<device>.json`, `.md`).
 """
 
 from __future__ import annotations
@@ -60,6 +66,57 @@ def env_only_throughput(env, num_envs: int, steps: int = 64, repeats: int = 3) -
     return {"env_only_env_steps_per_s": num_envs * steps / best, "env_only_compile_s": compile_and_first - best}
 
 
+def seed_scaling(env, config, sizes, chunks: int = 3) -> list[dict]:
+    """Per population size S: compile + first chunk, median steady chunk time, summed env steps/s."""
+    from endojax.agents.seeds import make_seed_train
+
+    rows, trainer = [], None
+    for S in sizes:
+        st = make_seed_train(env, config, range(S), trainer=trainer)
+        trainer = st.trainer
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(st.init())
+        init_s = time.perf_counter() - t0
+        times = []
+        for _ in range(chunks + 1):
+            t0 = time.perf_counter()
+            state, m = st.chunk(state)
+            jax.block_until_ready(m)
+            times.append(time.perf_counter() - t0)
+        chunk_s = float(np.median(times[1:]))
+        rows.append({"seeds": S, "init_s": init_s, "compile_and_first_chunk_s": times[0], "chunk_s": chunk_s,
+                     "updates_started": bool(np.all(np.asarray(m["updated_unrolls"]) > 0)),
+                     "env_steps_per_s_all_seeds": S * config.env_steps_per_chunk / chunk_s})
+        print(f"{S} seeds: chunk {chunk_s:.3f} s, {rows[-1]['env_steps_per_s_all_seeds']:.0f} env steps/s "
+              f"over the seeds (compile + first chunk {times[0]:.1f} s)", flush=True)
+        del state
+    return rows
+
+
+def write_seed_scaling(rows, preset_name, env_name, config, argv, outdir: Path) -> Path:
+    hw = hardware_description()
+    out = {"device": hw["device"], "hardware": hw, "task": f"{env_name} ({preset_name})",
+           "train_config": config.to_dict(), "env_steps_per_chunk_per_seed": config.env_steps_per_chunk,
+           "rows": rows}
+    stem = outdir / f"train_seeds_{preset_name}_{hw['device'].replace(' ', '_').replace('/', '_')}"
+    stem.with_suffix(".json").write_text(json.dumps(out, indent=2))
+    base = rows[0]["env_steps_per_s_all_seeds"] / rows[0]["seeds"]  # (throughput of one seed)
+    lines = [f"# Seed populations in one program: {out['task']}", "",
+             f"Device: {hw['device']} ({hw['platform']}); CPU: {hw['cpu']} x{hw['cpu_count']}; jax {hw['jax']}. "
+             f"{config.num_envs} envs and {config.env_steps_per_chunk} env steps per chunk per seed; "
+             "steady chunk time = median of the chunks after the first.", "",
+             f"Command: `{' '.join(['python experiments/bench_train.py'] + list(argv))}`", "",
+             "| seeds | compile + first chunk (s) | chunk (s) | env steps/s, all seeds | vs one seed alone | updates ran |",
+             "|---:|---:|---:|---:|---:|---|"]
+    for r in rows:
+        lines.append(f"| {r['seeds']} | {r['compile_and_first_chunk_s']:.1f} | {r['chunk_s']:.3f} | "
+                     f"{r['env_steps_per_s_all_seeds']:.0f} | {r['env_steps_per_s_all_seeds'] / base:.2f}x | "
+                     f"{'yes' if r['updates_started'] else 'no (before learning_starts)'} |")
+    stem.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print(f"wrote {stem}.json, .md")
+    return stem
+
+
 def main(argv=None):
     presets, default = _presets()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -74,6 +131,8 @@ def main(argv=None):
     ap.add_argument("--no-env-only", action="store_true",
                     help="skip the environment-only throughput (one env compile fewer)")
     ap.add_argument("--name", default=None, help="output name (default: the preset's)")
+    ap.add_argument("--seed-scaling", default=None, metavar="S1,S2,...",
+                    help="measure populations of these seed counts in one vmapped program instead")
     ap.add_argument("--out", default="benchmarks/")
     args = ap.parse_args(argv)
 
@@ -82,6 +141,13 @@ def main(argv=None):
     config = preset.config.replace(**dict(cli._parse_override(s, preset.config) for s in args.set))
     env_kw = dict(cli.parse_env_override(s) for s in args.env_set)
     env = preset.make_env(**env_kw)
+    if args.seed_scaling:
+        outdir = Path(args.out)
+        outdir.mkdir(parents=True, exist_ok=True)
+        sizes = [int(x) for x in args.seed_scaling.split(",")]
+        argv_list = list(argv if argv is not None else sys.argv[1:])
+        return write_seed_scaling(seed_scaling(env, config, sizes), args.name or args.preset, preset.env_name,
+                                  config, argv_list, outdir)
     import tempfile
 
     run_dir = Path(args.run_dir) if args.run_dir else Path(tempfile.mkdtemp(prefix="bench_train_"))

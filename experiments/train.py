@@ -4,10 +4,13 @@
     python experiments/train.py --preset cpu-toy --run-dir runs/toy
     python experiments/train.py --run-dir runs/toy --resume      # continue after an interruption
     python experiments/train.py --preset cpu-toy --set algorithm='ddpg' --set recurrent=False
+    python experiments/train.py --preset cpu-toy --seeds 0,1,2   # three seeds in one vmapped program
 
 Writes into the run directory: config.json, metrics.jsonl, tensorboard/, checkpoints/
 and summary.json (the trained policy's deterministic evaluation against a uniform
 random policy on the same evaluation seeds: success rate, path ratio, return, length).
+With --seeds, each seed gets that run folder as <run-dir>/seed_<s>/, and <run-dir>/summary.json
+the mean and std over the seeds (endojax.agents.seeds).
 A preset is an environment factory plus a TrainConfig; adding one is one entry in PRESETS.
 """
 
@@ -153,6 +156,8 @@ def main(argv=None):
     ap.add_argument("--total-env-steps", type=int, default=None,
                     help="stop after this many environment steps (summed over parallel envs)")
     ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument("--seeds", default=None, metavar="S1,S2,...",
+                    help="train these seeds together, vmapped in one program (one folder per seed)")
     ap.add_argument("--no-checkpoint-replay", action="store_true",
                     help="leave the replay buffer out of checkpoints (smaller; resume is then approximate)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -185,8 +190,13 @@ def main(argv=None):
     run_dir = Path(args.run_dir or f"runs/{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
     if args.resume and args.run_dir is None:
         raise SystemExit("--resume needs --run-dir")
+    if args.seeds and args.seed is not None:
+        raise SystemExit("--seed and --seeds: give one (--seeds sets each member's seed)")
     env_kw = dict(parse_env_override(s) for s in args.env_set)
-    result = train(preset.make_env(**env_kw), config, run_dir, resume=args.resume,
+    env = preset.make_env(**env_kw)
+    if args.seeds:
+        return _train_seeds(args, env, config, run_dir, preset)
+    result = train(env, config, run_dir, resume=args.resume,
                    total_env_steps=args.total_env_steps, progress=not args.no_progress,
                    env_name=preset.env_name)
     s = result.summary
@@ -200,6 +210,31 @@ def main(argv=None):
         from endojax.agents.policy import export_policy
 
         print(f"policy exported to {export_policy(run_dir, args.export)}")
+    return result
+
+
+def _train_seeds(args, env, config, run_dir, preset):
+    from endojax.agents.seeds import seed_folder, train_seeds
+
+    try:
+        seeds = [int(x) for x in args.seeds.split(",")]
+    except ValueError:
+        raise SystemExit(f"--seeds expects comma-separated integers, got {args.seeds!r}") from None
+    result = train_seeds(env, config, seeds, run_dir, resume=args.resume, total_env_steps=args.total_env_steps,
+                         progress=not args.no_progress, env_name=preset.env_name)
+    s = result.summary
+    print(f"run dir: {run_dir} (one folder per seed: seed_<s>/)")
+    print(f"{s['env_steps_per_seed']} env steps per seed, {len(seeds)} seeds, {s['wall_clock_s']:.1f} s "
+          f"on {s['hardware']['device']}")
+    for k, v in s["trained"].items():
+        print(f"  {k:16s} trained {v['mean']:8.3f} +- {v['std']:.3f} over the seeds   "
+              f"random {s['random'].get(k, float('nan')):8.3f}")
+    if args.export:
+        from endojax.agents.policy import export_policy
+
+        for seed in seeds:
+            print(f"seed {seed}: policy exported to "
+                  f"{export_policy(seed_folder(run_dir, seed), Path(args.export) / f'seed_{seed}')}")
     return result
 
 

@@ -161,3 +161,7 @@ def test_train_cli_presets_and_overrides(capsys):
     assert cli._parse_override("algorithm=ddpg", cfg) == ("algorithm", "ddpg")
     with pytest.raises(SystemExit, match="unknown TrainConfig field"):
         cli._parse_override("lstm_size=3", cfg)
+    with pytest.raises(SystemExit, match="comma-separated integers"):
+        cli.main(["--preset", "cpu-toy", "--seeds", "0,x", "--run-dir", "unused"])
+    with pytest.raises(SystemExit, match="give one"):
+        cli.main(["--preset", "cpu-toy", "--seed", "1", "--seeds", "0,1", "--run-dir", "unused"])

@@ -947,6 +947,44 @@ def _chunk_record(m: dict, chunk_wall_s: float, steps_per_chunk: int) -> dict:
     return rec
 
 
+class RunLog:
+    """What a run writes into its folder as it goes: `config.json` at the start, one JSON record
+    per line in `metrics.jsonl` (flushed per record, so a killed run keeps its curve) and the same
+    scalars to TensorBoard, `summary.json` at `close`. `run_dir=None` writes nothing; `log_fn(rec)`, if
+    given, sees every record either way."""
+
+    def __init__(self, run_dir: Optional[Path], config: TrainConfig, env_info: dict,
+                 network_config: NetworkConfig, log_fn: Optional[Callable[[dict], None]] = None):
+        self.run_dir, self.log_fn = run_dir, log_fn
+        self.writer = self.jsonl = None
+        if run_dir is not None:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            (run_dir / "config.json").write_text(json.dumps(
+                {"train_config": config.to_dict(), "env": env_info, "network": network_config.to_dict()}, indent=2))
+            from tensorboardX import SummaryWriter
+
+            self.writer = SummaryWriter(str(run_dir / "tensorboard"))
+            self.jsonl = open(run_dir / "metrics.jsonl", "a")
+
+    def __call__(self, rec: dict) -> None:
+        if self.jsonl is not None:
+            self.jsonl.write(json.dumps(rec) + "\n")
+            self.jsonl.flush()
+            for k, v in rec.items():
+                if isinstance(v, (int, float)) and k not in ("env_steps", "seed"):
+                    self.writer.add_scalar(f"{rec['kind']}/{k}", v, rec["env_steps"])
+        if self.log_fn is not None:
+            self.log_fn(rec)
+
+    def close(self, summary: Optional[dict] = None) -> None:
+        if self.jsonl is not None:
+            if summary is not None:
+                (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+            self.writer.close()
+            self.jsonl.close()
+            self.jsonl = None
+
+
 @dataclasses.dataclass
 class TrainResult:
     state: TrainState
@@ -1002,8 +1040,6 @@ def train(
     env_info = describe_env(env, env_name)
     writes = run_dir is not None and jax.process_index() == 0
     wall_offset = 0.0
-    writer = None
-    jsonl = None
     if run_dir is not None:
         run_dir = Path(run_dir)
         existing = ckpt.latest_checkpoint(run_dir)
@@ -1026,27 +1062,8 @@ def train(
     else:
         state = trainer.init(jax.random.PRNGKey(config.seed))
 
-    if writes:  # (after a successful restore: a refused resume changes nothing)
-        (run_dir / "config.json").write_text(
-            json.dumps({"train_config": config.to_dict(), "env": env_info,
-                        "network": trainer.network_config.to_dict()}, indent=2)
-        )
-        from tensorboardX import SummaryWriter
-
-        writer = SummaryWriter(str(run_dir / "tensorboard"))
-        jsonl = open(run_dir / "metrics.jsonl", "a")
-
-    def log(rec: dict):
-        if jsonl is not None:
-            jsonl.write(json.dumps(rec) + "\n")
-            jsonl.flush()
-        if writer is not None:
-            prefix = rec["kind"]
-            for k, v in rec.items():
-                if isinstance(v, (int, float)) and k not in ("env_steps",):
-                    writer.add_scalar(f"{prefix}/{k}", v, rec["env_steps"])
-        if log_fn is not None:
-            log_fn(rec)
+    # (opened after a successful restore: a refused resume changes nothing)
+    log = RunLog(run_dir if writes else None, config, env_info, trainer.network_config, log_fn)
 
     from tqdm.auto import tqdm
 
@@ -1109,10 +1126,7 @@ def train(
         trainer.evaluate(state.agent.params, state.obs_norm, config.eval_seed, random_policy=True)))
     summary = build_summary(last_eval, rand, config, env_info, int(state.env_steps),
                             int(state.grad_steps), wall)
-    if writes:
-        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-        writer.close()
-        jsonl.close()
+    log.close(summary)
     return TrainResult(state=state, trainer=trainer, run_dir=run_dir, summary=summary)
 
 

@@ -1,0 +1,290 @@
+"""Several seeds of one training run as one jitted program (PureJaxRL's vmap over seeds).
+
+`make_seed_train(env, config, seeds)` vmaps `make_train`'s `init`, `chunk` and `evaluate` over a
+leading seed axis S of the whole `TrainState` (parameters, optimiser states, replay, environments,
+keys): every seed's collection and updates run in the same compiled program, so S seeds cost one
+program's kernel launches with S times the work in each. (On a GPU a single seed's updates, batches
+of a few hundred sequences, leave most of the card idle; S seeds fill more of it.)
+
+`train_seeds` is `train` for such a population. Seed `s` is the run `train(env,
+config.replace(seed=s), run_dir / f"seed_{s}")` would make: its collection (environments, policy
+actions, LSTM carries, replay) is that run's bit for bit until learning starts (tested); the
+gradient updates then round differently under vmap (on CPU the parameters differed by up to 6e-4
+after one chunk of 128 updates of the toy task, Adam amplifying float32 rounding), so later the
+two runs are statistically, not bitwise, the same. Each seed
+keeps that standard run folder (`config.json`, `metrics.jsonl`, `tensorboard/`, `checkpoints/`,
+`summary.json`), so `export_policy`, `load_policy_params` and a plain `train(..., resume=True)` work
+on it unchanged; `run_dir/summary.json` aggregates the final evaluations over the seeds (mean, std
+and the per-seed values). All seeds evaluate on the same `config.eval_seed` episodes.
+
+One device only: the data-parallel mesh (`TrainConfig.devices` > 1) and the seed axis are not
+combined yet.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Callable, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import Env
+
+from endojax.agents import checkpoint as ckpt
+from endojax.agents.train import (
+    RunLog,
+    TrainConfig,
+    Trainer,
+    TrainState,
+    _chunk_record,
+    build_summary,
+    describe_env,
+    hardware_description,
+    make_train,
+    summarize_episodes,
+)
+
+# Final-evaluation quantities aggregated over the seeds in run_dir/summary.json.
+AGGREGATED = ("success_rate", "path_ratio_mean", "return_mean", "length_mean")
+
+
+def seed_folder(run_dir: str | Path, seed: int) -> Path:
+    """Where seed `seed` of a population run keeps its standard run folder."""
+    return Path(run_dir) / f"seed_{seed}"
+
+
+def stack(states: Sequence) -> TrainState:
+    """Pytrees of the same structure -> one with a leading axis of len(states)."""
+    return jax.tree.map(lambda *x: jnp.stack(x), *states)
+
+
+def unstack(state, i: int):
+    """Member `i` of a stacked pytree."""
+    return jax.tree.map(lambda x: x[i], state)
+
+
+@dataclasses.dataclass(frozen=True)
+class SeedTrainer:
+    """`make_seed_train`'s result; every function is jitted and vmapped over the seed axis S.
+
+    init() -> TrainState with leading axis S (seed s from `jax.random.PRNGKey(s)`, as `train`).
+    chunk(state) -> (state, metrics (S,) each): one chunk of every seed (donates state).
+    evaluate(state, random_policy=False) -> per-episode arrays (S, eval_episodes).
+    """
+
+    trainer: Trainer
+    seeds: tuple[int, ...]
+    init: Callable
+    chunk: Callable
+    evaluate: Callable
+
+    @property
+    def config(self) -> TrainConfig:
+        return self.trainer.config
+
+
+def _check_seeds(seeds) -> tuple[int, ...]:
+    seeds = tuple(int(s) for s in seeds)
+    if not seeds:
+        raise ValueError("make_seed_train: seeds is empty; give at least one seed.")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"make_seed_train: seeds {seeds} repeat a seed (the runs would be identical).")
+    return seeds
+
+
+def make_seed_train(env: Env, config: TrainConfig, seeds: Sequence[int],
+                    trainer: Optional[Trainer] = None) -> SeedTrainer:
+    """The jitted functions of `make_train(env, config)`, vmapped over `seeds`."""
+    seeds = _check_seeds(seeds)
+    trainer = trainer or make_train(env, config)
+    if trainer.mesh is not None:
+        raise ValueError(
+            f"make_seed_train: the trainer spans {trainer.device_count} devices (TrainConfig.devices); "
+            "a seed population runs on one device for now. Set devices=1 (--set devices=1)."
+        )
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+    eval_seed = config.eval_seed
+
+    def evaluate(state, random_policy):
+        # (random_policy is traced, as in Trainer.evaluate: one compiled program for both)
+        return jax.vmap(lambda p, n: trainer.evaluate(p, n, eval_seed, random_policy))(
+            state.agent.params, state.obs_norm)
+
+    jit_evaluate = jax.jit(evaluate)
+    return SeedTrainer(
+        trainer=trainer,
+        seeds=seeds,
+        init=jax.jit(lambda: jax.vmap(trainer.init)(keys)),
+        chunk=jax.jit(jax.vmap(trainer.chunk), donate_argnums=0),
+        evaluate=lambda state, random_policy=False: jit_evaluate(state, jnp.asarray(random_policy)),
+    )
+
+
+@dataclasses.dataclass
+class SeedsResult:
+    """state: the stacked TrainState (S, ...); summaries: each seed's `train` summary;
+    summary: the aggregate written to run_dir/summary.json."""
+
+    state: TrainState
+    seed_trainer: SeedTrainer
+    run_dir: Optional[Path]
+    summaries: list
+    summary: dict
+
+
+def _common_checkpoint_steps(run_dir: Path, seeds: tuple[int, ...]) -> Optional[int]:
+    """The newest env-step count at which every seed has a checkpoint (a save interrupted between
+    seeds leaves some seeds one checkpoint ahead)."""
+    steps = []
+    for s in seeds:
+        found = {int(ckpt.read_manifest(p)["env_steps"]) for p in ckpt.list_checkpoints(seed_folder(run_dir, s))}
+        steps.append(found)
+    common = set.intersection(*steps) if steps else set()
+    if not common:
+        have = {s: sorted(f) for s, f in zip(seeds, steps)}
+        raise ckpt.CheckpointError(
+            f"train_seeds(resume=True): no env-step count has a checkpoint for every seed in {run_dir} "
+            f"(per seed: {have}). Resume the seeds one by one with train(), or start a new run directory.")
+    return max(common)
+
+
+def aggregate(summaries: Sequence[dict], seeds: Sequence[int]) -> dict:
+    """Mean, std (population, ddof 0) and per-seed values of the final evaluations."""
+    out = {}
+    for k in AGGREGATED:
+        vals = [s["trained"][k] for s in summaries if k in s["trained"]]
+        if len(vals) == len(summaries):
+            out[k] = {"mean": float(np.mean(vals)), "std": float(np.std(vals)), "per_seed": vals}
+    rand = summaries[0]["random"]  # (the random policy's episodes do not depend on the seed's parameters)
+    return {"seeds": list(seeds), "trained": out,
+            "random": {k: rand[k] for k in AGGREGATED if k in rand}}
+
+
+def train_seeds(
+    env: Env,
+    config: TrainConfig,
+    seeds: Sequence[int],
+    run_dir: Optional[str | Path] = None,
+    *,
+    resume: bool = False,
+    total_env_steps: Optional[int] = None,
+    progress: bool = True,
+    env_name: Optional[str] = None,
+    log_fn: Optional[Callable[[dict], None]] = None,
+    seed_trainer: Optional[SeedTrainer] = None,
+    max_wall_clock_s: Optional[float] = None,
+) -> SeedsResult:
+    """`train` for every seed in `seeds` at once (one vmapped program; see the module docstring).
+
+    `total_env_steps` and `max_wall_clock_s` are per seed (each seed makes that many env steps),
+    as in `train`; records carry a `seed` key. `resume=True` continues every seed from the newest
+    checkpoint they all have.
+    """
+    from tqdm.auto import tqdm
+
+    t_start = time.perf_counter()
+    seeds = _check_seeds(seeds)
+    if jax.process_count() > 1:
+        raise ValueError("train_seeds: single-process only (see train() for jobs of several processes).")
+    st = seed_trainer or make_seed_train(env, config, seeds)
+    if st.seeds != seeds or st.config != config or st.trainer.env is not env:
+        raise ValueError("train_seeds(seed_trainer=...): it was built for other seeds, env or config.")
+    configs = [config.replace(seed=s) for s in seeds]
+    total = int(total_env_steps if total_env_steps is not None else config.total_env_steps)
+    env_info = describe_env(env, env_name)
+    wall_offset = 0.0
+    if run_dir is not None:
+        run_dir = Path(run_dir)
+        held = [s for s in seeds if ckpt.latest_checkpoint(seed_folder(run_dir, s)) is not None]
+        if held and not resume:
+            raise FileExistsError(
+                f"{run_dir} already holds checkpoints of seeds {held}; pass resume=True (--resume) to "
+                "continue them, or choose a new run directory.")
+    state = st.init()
+    if resume:
+        if run_dir is None:
+            raise ValueError("train_seeds(resume=True) needs run_dir.")
+        steps = _common_checkpoint_steps(run_dir, seeds)
+        restored = []
+        for i, (s, c) in enumerate(zip(seeds, configs)):
+            path = next(p for p in ckpt.list_checkpoints(seed_folder(run_dir, s))
+                        if int(ckpt.read_manifest(p)["env_steps"]) == steps)
+            one, manifest = ckpt.restore_checkpoint(path, unstack(state, i), config=c, env_info=env_info)
+            restored.append(one)
+            wall_offset = max(wall_offset, float(manifest.get("wall_clock_s", 0.0)))
+        state = stack(restored)
+    logs = [RunLog(None if run_dir is None else seed_folder(run_dir, s), c, env_info,
+                   st.trainer.network_config, log_fn) for s, c in zip(seeds, configs)]
+
+    def evaluate(state, random_policy=False) -> list[dict]:
+        per_ep = jax.device_get(st.evaluate(state, random_policy))
+        return [summarize_episodes(unstack(per_ep, i)) for i in range(len(seeds))]
+
+    def run_eval(state, wall) -> list[dict]:
+        recs = [{"kind": "eval", "seed": s, "env_steps": int(state.env_steps[i]), "wall_clock_s": wall, **e}
+                for i, (s, e) in enumerate(zip(seeds, evaluate(state)))]
+        for log, rec in zip(logs, recs):
+            log(rec)
+        return recs
+
+    def save(state, wall):
+        if run_dir is None:
+            return
+        for i, (s, c) in enumerate(zip(seeds, configs)):
+            ckpt.save_checkpoint(seed_folder(run_dir, s), unstack(state, i), config=c, env_info=env_info,
+                                 include_replay=config.checkpoint_replay, keep=config.keep_checkpoints,
+                                 wall_clock_s=wall)
+
+    per_chunk = config.env_steps_per_chunk
+    S = len(seeds)
+    bar = tqdm(total=total, initial=int(state.env_steps[0]), unit="step", disable=not progress,
+               dynamic_ncols=True, desc=f"train x{S} seeds")
+    last_eval = None
+    try:
+        while int(state.env_steps[0]) < total:
+            t0 = time.perf_counter()
+            state, m = st.chunk(state)
+            m = jax.device_get(m)
+            dt = time.perf_counter() - t0
+            wall = wall_offset + time.perf_counter() - t_start
+            recs = [{"kind": "train", "seed": s, "wall_clock_s": wall,
+                     **_chunk_record(unstack(m, i), dt, per_chunk)} for i, s in enumerate(seeds)]
+            for log, rec in zip(logs, recs):
+                log(rec)
+            chunk_index = recs[0]["env_steps"] // per_chunk
+            if config.eval_every_chunks > 0 and chunk_index % config.eval_every_chunks == 0:
+                last_eval = run_eval(state, wall)
+            success = [r.get("success_rate", float("nan")) for r in last_eval] if last_eval else []
+            bar.set_postfix(steps_s=f"{S * per_chunk / dt:.0f}",
+                            eval=" ".join(f"{x:.2f}" for x in success) or "-", refresh=False)
+            bar.update(recs[0]["env_steps"] - bar.n)
+            if config.checkpoint_every_chunks > 0 and chunk_index % config.checkpoint_every_chunks == 0:
+                save(state, wall)
+            if max_wall_clock_s is not None and wall >= max_wall_clock_s:
+                break
+    finally:
+        bar.close()
+
+    wall = wall_offset + time.perf_counter() - t_start
+    if last_eval is None or last_eval[0]["env_steps"] != int(state.env_steps[0]):
+        last_eval = run_eval(state, wall)
+    save(state, wall)
+    rand = evaluate(state, random_policy=True)
+    summaries = []
+    for i, (log, c) in enumerate(zip(logs, configs)):
+        summary = build_summary(last_eval[i], rand[i], c, env_info, int(state.env_steps[i]),
+                                int(state.grad_steps[i]), wall)
+        summary["seed"] = seeds[i]
+        log.close(summary)
+        summaries.append(summary)
+    summary = {"env": env_info, "algorithm": config.algorithm, "recurrent": config.recurrent,
+               "env_steps_per_seed": int(state.env_steps[0]), "wall_clock_s": wall,
+               "eval_seed": config.eval_seed, "eval_episodes": config.eval_episodes,
+               "hardware": hardware_description(), **aggregate(summaries, seeds)}
+    if run_dir is not None:
+        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return SeedsResult(state=state, seed_trainer=st, run_dir=run_dir, summaries=summaries, summary=summary)
