@@ -101,6 +101,8 @@ def make_seed_train(env: Env, config: TrainConfig, seeds: Sequence[int],
     """The jitted functions of `make_train(env, config)`, vmapped over `seeds`."""
     seeds = _check_seeds(seeds)
     trainer = trainer or make_train(env, config)
+    if trainer.config != config or trainer.env is not env:
+        raise ValueError("make_seed_train(trainer=...): the trainer was built for another env or config.")
     if trainer.mesh is not None:
         raise ValueError(
             f"make_seed_train: the trainer spans {trainer.device_count} devices (TrainConfig.devices); "
@@ -136,7 +138,7 @@ class SeedsResult:
     summary: dict
 
 
-def _common_checkpoint_steps(run_dir: Path, seeds: tuple[int, ...]) -> Optional[int]:
+def _common_checkpoint_steps(run_dir: Path, seeds: tuple[int, ...]) -> int:
     """The newest env-step count at which every seed has a checkpoint (a save interrupted between
     seeds leaves some seeds one checkpoint ahead)."""
     steps = []

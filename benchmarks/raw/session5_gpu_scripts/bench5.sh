@@ -1,5 +1,6 @@
 #!/bin/bash
-# Prepared in session 7 (2026-12-13) for the device tool; not yet run.
+# Prepared in session 7 (2026-12-13) for the device tool. Its NMPC part ran in session 8 (T1=140 T2=1 T3=1, H100:
+# benchmarks/nmpc_gpu_nvidia_h100_80gb_hbm3.md); the stress at "highest" and the 32768-env run have not run yet.
 # Run from the repository root with a 'git archive HEAD endojax experiments assets pyproject.toml benchmarks/nmpc_ipopt_reference.json' copy in gpu_src/ and carry [.whl].
 # Issue 5: the NMPC on the GPU again after its products were made full precision (the H100 run before had them in TF32,
 # benchmarks/nmpc_gpu_nvidia_h100_80gb_hbm3.md). Issue 3: does TF32 matter to the physics too? The post-fix stress
