@@ -140,3 +140,37 @@ def training_curve_figure(curve: list[dict], title: str = "", random_success: fl
         fig.suptitle(title)
     fig.tight_layout()
     return fig
+
+
+def seed_curves_figure(curves: dict, title: str = "", random: dict | None = None,
+                       metrics: tuple[str, ...] = ("success_rate", "path_ratio_mean")):
+    """Evaluation curves of a seed population against environment steps: each seed thin, their mean bold.
+
+    curves: {seed: [evaluation records in order, each with `env_steps` and the `metrics`]} (the seeds'
+    `kind == "eval"` records of metrics.jsonl). random: a uniform random policy's values on the same
+    episodes ({metric: value}), drawn dashed. One panel per metric the records carry.
+    """
+    metrics = tuple(m for m in metrics if all(m in r for c in curves.values() for r in c))
+    if not curves or not metrics or not all(curves.values()):
+        raise ValueError("seed_curves_figure: need at least one evaluation point per seed")
+    fig, axes = plt.subplots(1, len(metrics), figsize=(5 * len(metrics), 3.6), squeeze=False)
+    for ax, m in zip(axes[0], metrics):
+        by_step = []  # per seed {env_steps: value}; a resumed run's repeated step keeps its last record
+        for i, (seed, c) in enumerate(sorted(curves.items())):
+            by_step.append({int(r["env_steps"]): float(r[m]) for r in c})
+            steps = sorted(by_step[-1])
+            ax.plot(np.array(steps) / 1e6, [by_step[-1][k] for k in steps], "-", lw=1, alpha=0.5,
+                    color=plt.cm.tab10(i % 10), label=f"seed {seed}")
+        common = sorted(set.intersection(*(set(d) for d in by_step)))
+        ax.plot(np.array(common) / 1e6, [np.mean([d[k] for d in by_step]) for k in common], "o-", lw=2.2,
+                color="black", label=f"mean of {len(curves)}")
+        if random and m in random:
+            ax.axhline(random[m], color="#7f7f7f", ls="--", label="uniform random")
+        ax.set_xlabel("environment steps per seed (millions)")
+        ax.set_ylabel(m.replace("_mean", "").replace("_", " "))
+        ax.grid(alpha=0.3)
+    axes[0][-1].legend(loc="best", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig

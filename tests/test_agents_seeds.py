@@ -70,6 +70,7 @@ def test_population_resumes_exactly_and_leaves_standard_run_folders(toy, tmp_pat
     for k, v in agg["trained"].items():
         vals = [p["trained"][k] for p in per_seed]
         assert v["per_seed"] == vals and v["mean"] == pytest.approx(np.mean(vals))
+    assert (tmp_path / "full" / "curves.png").stat().st_size > 0
     records = [json.loads(line) for line in (seed_folder(tmp_path / "full", 3) / "metrics.jsonl").open()]
     assert {r["seed"] for r in records} == {3} and records[-1]["kind"] == "eval"
 
@@ -104,3 +105,20 @@ def test_bad_seed_lists_are_refused(toy):
         make_seed_train(env, config, (1, 1), trainer=st.trainer)
     with pytest.raises(ValueError, match="other seeds"):
         train_seeds(env, config, (0, 1), None, progress=False, seed_trainer=st)
+
+
+def test_seed_curves_figure_means_the_seeds_at_common_steps():
+    from endojax.figures import plt, seed_curves_figure
+
+    curves = {0: [{"env_steps": 10, "success_rate": 0.0}, {"env_steps": 20, "success_rate": 1.0}],
+              # (seed 1 resumed: step 20 logged twice, the last record counts; step 30 only here)
+              1: [{"env_steps": 10, "success_rate": 0.5}, {"env_steps": 20, "success_rate": 0.0},
+                  {"env_steps": 20, "success_rate": 0.5}, {"env_steps": 30, "success_rate": 1.0}]}
+    fig = seed_curves_figure(curves, random={"success_rate": 0.1})
+    (ax,) = fig.axes  # (no path ratio in the records: one panel)
+    mean = next(line for line in ax.lines if line.get_label().startswith("mean"))
+    np.testing.assert_allclose(mean.get_xdata(), [1e-5, 2e-5])
+    np.testing.assert_allclose(mean.get_ydata(), [0.25, 0.75])
+    plt.close(fig)
+    with pytest.raises(ValueError, match="evaluation point"):
+        seed_curves_figure({0: []})

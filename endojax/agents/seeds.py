@@ -15,7 +15,8 @@ two runs are statistically, not bitwise, the same. Each seed
 keeps that standard run folder (`config.json`, `metrics.jsonl`, `tensorboard/`, `checkpoints/`,
 `summary.json`), so `export_policy`, `load_policy_params` and a plain `train(..., resume=True)` work
 on it unchanged; `run_dir/summary.json` aggregates the final evaluations over the seeds (mean, std
-and the per-seed values). All seeds evaluate on the same `config.eval_seed` episodes.
+and the per-seed values) and `run_dir/curves.png` draws every seed's evaluation curve and their mean.
+All seeds evaluate on the same `config.eval_seed` episodes.
 
 One device only: the data-parallel mesh (`TrainConfig.devices` > 1) and the seed axis are not
 combined yet.
@@ -154,6 +155,20 @@ def _common_checkpoint_steps(run_dir: Path, seeds: tuple[int, ...]) -> int:
     return max(common)
 
 
+def _write_curves(run_dir: Path, seeds, summary: dict) -> None:
+    """run_dir/curves.png: every seed's evaluations (from its metrics.jsonl, so resumed runs are whole)."""
+    from endojax.figures import plt, seed_curves_figure
+
+    curves = {}
+    for s in seeds:
+        lines = (seed_folder(run_dir, s) / "metrics.jsonl").read_text().splitlines()
+        curves[s] = [r for r in map(json.loads, lines) if r["kind"] == "eval"]
+    fig = seed_curves_figure(curves, f"{summary['env']['name']}, {summary['algorithm']}, "
+                             f"{len(seeds)} seeds, {summary['hardware']['device']}", summary["random"])
+    fig.savefig(run_dir / "curves.png", dpi=110)
+    plt.close(fig)
+
+
 def aggregate(summaries: Sequence[dict], seeds: Sequence[int]) -> dict:
     """Mean, std (population, ddof 0) and per-seed values of the final evaluations."""
     out = {}
@@ -289,4 +304,5 @@ def train_seeds(
                "hardware": hardware_description(), **aggregate(summaries, seeds)}
     if run_dir is not None:
         (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        _write_curves(run_dir, seeds, summary)
     return SeedsResult(state=state, seed_trainer=st, run_dir=run_dir, summaries=summaries, summary=summary)
