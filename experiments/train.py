@@ -65,6 +65,9 @@ PRESETS: dict[str, RunPreset] = {
         env_name="PointNavigation",
         description="toy task at GPU scale (4096 envs, paper-sized networks): trainer throughput",
     ),
+    # One update per env step: the physics, not the updates, is the CPU's cost here (the same wall clock as
+    # 1/4), and at 1/4 the final success was a coin toss over seeds (0/8 for 3 of 4 runs; 1/8 and 7/8 at 1.0:
+    # benchmarks/raw/train_cpu_preset_seeds_lr_cpu_2026-12-13.txt).
     "cpu": RunPreset(
         make_env=lambda **kw: _arch_env(**{"targets": ("lsa",), "max_steps": 60, "n_body": 6, "n_tip": 4,
                                            **RANDOMISATION, **kw}),
@@ -72,7 +75,7 @@ PRESETS: dict[str, RunPreset] = {
                             replay_capacity_episodes=200, learning_starts_env_steps=512,
                             random_actions_env_steps=512, total_env_steps=4_096, unrolls_per_chunk=8,
                             eval_every_chunks=4, eval_episodes=8, checkpoint_every_chunks=4,
-                            update_to_data=1 / 4),
+                            update_to_data=1.0),
         env_name="NavigationEnv(default arch, LSA, 10-segment wire)",
         description="guidewire to the left subclavian on the default arch; a few minutes on 2 CPU cores",
     ),
