@@ -139,6 +139,17 @@ def test_grid_sdf_agrees_near_wall():
     # Far outside the grid box the value still grows with distance.
     far = jnp.array([500.0, 0.0, 0.0])
     assert float(sdf(gtree, far)) > 400.0
+    # The gradient is the contact normal: finite inside the box (it was NaN there, and the wire passed
+    # through the walls) and outside it, and along the analytic one near the wall.
+    grad = jax.vmap(jax.grad(lambda q, t: sdf(t, q)), in_axes=(0, None))
+    g_grid, g_exact = np.asarray(grad(p, gtree)), np.asarray(grad(p, tree))
+    assert np.all(np.isfinite(g_grid))
+    cos = np.sum(g_grid * g_exact, 1) / (np.linalg.norm(g_grid, axis=1) * np.linalg.norm(g_exact, axis=1))
+    angle_deg = np.degrees(np.arccos(np.clip(cos[np.asarray(near)], -1, 1)))
+    # (measured at 1 mm spacing: median 2.3, p90 7.6 degrees; up to ~75 at the creases' kinks)
+    assert np.median(angle_deg) < 4.0 and np.percentile(angle_deg, 90) < 12.0
+    g_far = np.asarray(jax.grad(lambda q: sdf(gtree, q))(far))
+    assert np.all(np.isfinite(g_far)) and g_far[0] > 0.9
 
 
 def test_closest_centreline():

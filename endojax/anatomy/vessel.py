@@ -442,7 +442,10 @@ def sdf_grid(grid: SdfGrid, p: jax.Array) -> jax.Array:
     shape = jnp.asarray(grid.values_mm.shape[-3:])
     g = (p - grid.origin_mm) / grid.spacing_mm
     gc = jnp.clip(g, 0.0, (shape - 1).astype(g.dtype))
-    outside = jnp.linalg.norm(g - gc, axis=-1) * grid.spacing_mm
+    d2 = jnp.sum((g - gc) ** 2, axis=-1)
+    # (not jnp.linalg.norm: inside the box g - gc = 0, where sqrt's derivative is infinite and the chain
+    # rule's 0 * inf made the whole SDF gradient, the contact normal, NaN)
+    outside = jnp.where(d2 > 0.0, jnp.sqrt(jnp.where(d2 > 0.0, d2, 1.0)), 0.0) * grid.spacing_mm
     i0 = jnp.clip(jnp.floor(gc).astype(jnp.int32), 0, shape - 2)
     f = gc - i0
     v = grid.values_mm
