@@ -152,6 +152,27 @@ def test_grid_sdf_agrees_near_wall():
     assert np.all(np.isfinite(g_far)) and g_far[0] > 0.9
 
 
+def test_filleted_grid_samples_the_filleted_lumen():
+    """`with_sdf_grid(fillet_mm=...)` keeps the environment's rounded ostia (`sdf_filleted`), not the plain union."""
+    from endojax.anatomy.vessel import sdf_filleted
+
+    tree = arch_mod.default_arch()
+    gtree = with_sdf_grid(tree, spacing_mm=1.0, fillet_mm=6.0)
+    n_branches = int(np.max(np.asarray(tree.seg_branch))) + 1
+    idx = jax.random.randint(jax.random.PRNGKey(3), (3000,), 0, tree.node_pos_mm.shape[0])
+    dirs = jax.random.normal(jax.random.PRNGKey(4), (3000, 3))
+    scale = jax.random.uniform(jax.random.PRNGKey(5), (3000, 1), minval=0.7, maxval=1.3)
+    p = tree.node_pos_mm[idx] + dirs / jnp.linalg.norm(dirs, axis=1, keepdims=True) * tree.node_radius_mm[idx][:, None] * scale
+    filleted = np.asarray(sdf_filleted(tree, p, 6.0, n_branches))
+    near = np.abs(filleted) < 2.0
+    err = np.abs(np.asarray(sdf(gtree, p)) - filleted)[near]
+    assert np.percentile(err, 95) < 0.08, np.percentile(err, 95)  # (measured 0.06 mm, as the plain grid's)
+    blended = near & (np.abs(filleted - np.asarray(sdf(tree, p))) > 0.3)  # where the fillet matters
+    assert blended.sum() > 20
+    err_b = np.abs(np.asarray(sdf(gtree, p)) - filleted)[blended]
+    assert np.median(err_b) < 0.1
+
+
 def test_closest_centreline():
     tree = y_tree()
     side = tree.branch_names.index("side")

@@ -504,7 +504,7 @@ def _round_cone_sdf_np(p: np.ndarray, a, b, ra, rb) -> np.ndarray:
 
 
 def grid_values(tree: VesselTree, origin_mm: np.ndarray, shape: tuple[int, int, int], spacing_mm: float,
-                band_mm: float) -> np.ndarray:
+                band_mm: float, fillet_mm: float = 0.0) -> np.ndarray:
     """(Gx, Gy, Gz) float32 SDF of the round-cone union at the nodes ``origin + spacing * (i, j, k)``.
 
     Each segment is evaluated only on the nodes of its bounding box grown by ``band_mm`` and min-reduced into
@@ -512,45 +512,65 @@ def grid_values(tree: VesselTree, origin_mm: np.ndarray, shape: tuple[int, int, 
     nodes farther than that from every segment are set to ``band_mm`` (they lie outside the lumen, beyond
     any wire that has not already failed). Why not the jitted union at every node: that evaluates every segment
     at every node (131 x 3.1M for the default arch, 2 minutes on a 2-core CPU); this takes a few seconds.
+    ``fillet_mm`` > 0: the values of `sdf_filleted` instead (each branch's union, then the branches joined by
+    the same smooth minimum), so a grid keeps the environment's rounded ostia.
     """
     origin = np.asarray(origin_mm, dtype=np.float64)
     shape = tuple(int(v) for v in shape)
-    vals = np.full(shape, np.inf)
     sa, sb = np.asarray(tree.seg_a_mm, np.float64), np.asarray(tree.seg_b_mm, np.float64)
     ra, rb = np.asarray(tree.seg_ra_mm, np.float64), np.asarray(tree.seg_rb_mm, np.float64)
-    real = np.abs(sa).max(axis=1) < PAD_FAR_MM / 2
+    real = np.nonzero(np.abs(sa).max(axis=1) < PAD_FAR_MM / 2)[0]
     hi_idx = np.asarray(shape) - 1
-    for k in np.nonzero(real)[0]:
-        r = max(ra[k], rb[k]) + band_mm
-        lo = np.clip(np.floor((np.minimum(sa[k], sb[k]) - r - origin) / spacing_mm), 0, hi_idx).astype(int)
-        hi = np.clip(np.ceil((np.maximum(sa[k], sb[k]) + r - origin) / spacing_mm), 0, hi_idx).astype(int)
-        axes = [origin[j] + spacing_mm * np.arange(lo[j], hi[j] + 1) for j in range(3)]
-        pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
-        box = tuple(slice(lo[j], hi[j] + 1) for j in range(3))
-        vals[box] = np.minimum(vals[box], _round_cone_sdf_np(pts, sa[k], sb[k], ra[k], rb[k]))
+    # (finite "no segment near" value: the smooth minimum of two infinities would be NaN)
+    empty = 1e4
+
+    def union(segments) -> np.ndarray:
+        vals = np.full(shape, empty)
+        for k in segments:
+            r = max(ra[k], rb[k]) + band_mm
+            lo = np.clip(np.floor((np.minimum(sa[k], sb[k]) - r - origin) / spacing_mm), 0, hi_idx).astype(int)
+            hi = np.clip(np.ceil((np.maximum(sa[k], sb[k]) + r - origin) / spacing_mm), 0, hi_idx).astype(int)
+            axes = [origin[j] + spacing_mm * np.arange(lo[j], hi[j] + 1) for j in range(3)]
+            pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+            box = tuple(slice(lo[j], hi[j] + 1) for j in range(3))
+            vals[box] = np.minimum(vals[box], _round_cone_sdf_np(pts, sa[k], sb[k], ra[k], rb[k]))
+        return vals
+
+    if fillet_mm <= 0.0:
+        vals = union(real)
+    else:  # the order of `sdf_filleted`: branches 1, 2, ... smoothly, then the introducer (0) plainly
+        branch = np.asarray(tree.seg_branch)[real]
+        n_branches = int(branch.max()) + 1
+        per = lambda i: union(real[branch == i])
+        vals = per(1) if n_branches > 1 else per(0)
+        for i in range(2, n_branches):
+            other = per(i)
+            h = np.maximum(fillet_mm - np.abs(vals - other), 0.0) / fillet_mm
+            vals = np.minimum(vals, other) - 0.25 * fillet_mm * h * h
+        vals = np.minimum(vals, per(0))
     return np.minimum(vals, band_mm).astype(np.float32)
 
 
 def with_sdf_grid(tree: VesselTree, spacing_mm: float = 1.0, margin_mm: float = 4.0,
-                  bounds_mm: tuple[np.ndarray, np.ndarray] | None = None) -> VesselTree:
+                  bounds_mm: tuple[np.ndarray, np.ndarray] | None = None, fillet_mm: float = 0.0) -> VesselTree:
     """Returns the tree with a signed-distance grid sampled from its analytic SDF (`grid_values`).
 
     The box is the lumen's bounds grown by ``margin_mm`` (or ``bounds_mm`` = (lo, hi), e.g. one box shared by
     a bank so the grids stack); values are exact within ``margin_mm`` of any wall. A stacked bank
     (`stack_trees`) gets one grid per anatomy in the union of their boxes. Memory is (extent / spacing)^3
-    float32 values: an arch at 1 mm is about 10 MB.
+    float32 values: an arch at 1 mm is about 10 MB. ``fillet_mm`` > 0 samples `sdf_filleted` (`grid_values`).
     """
     if tree.insertion_point_mm.ndim == 2:  # a bank
         trees = [index_tree(tree, i) for i in range(tree.insertion_point_mm.shape[0])]
         if bounds_mm is None:
             boxes = [t.bounds_mm for t in trees]
             bounds_mm = (np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0))
-        grids = [with_sdf_grid(t, spacing_mm, margin_mm, bounds_mm).grid for t in trees]
+        grids = [with_sdf_grid(t, spacing_mm, margin_mm, bounds_mm, fillet_mm).grid for t in trees]
         return tree.replace(grid=jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *grids))
     lo, hi = tree.bounds_mm if bounds_mm is None else (np.asarray(bounds_mm[0]), np.asarray(bounds_mm[1]))
     lo, hi = lo - margin_mm, hi + margin_mm
     n = np.ceil((hi - lo) / spacing_mm).astype(int) + 1
-    vals = grid_values(tree, lo, tuple(n), spacing_mm, max(margin_mm, 2.0 * spacing_mm))
+    vals = grid_values(tree, lo, tuple(n), spacing_mm, max(margin_mm, 2.0 * spacing_mm), fillet_mm)
     grid = SdfGrid(
         values_mm=jnp.asarray(vals, dtype=jnp.float32),
         origin_mm=jnp.asarray(lo, dtype=jnp.float32),

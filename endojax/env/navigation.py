@@ -64,14 +64,15 @@ class NavigationConfig:
         tip is closer than d_min_mm to the wall (0 by default, as in the decoupled design).
       max_penetration_mm: a capsule deeper than this past the wall counts as a simulation failure.
       sdf: the anatomy's SDF in the step: "tree" (default) uses the tree as given (its grid if it has one,
-        else the exact round-cone union); "grid" samples it onto a trilinear grid of spacing
-        sdf_grid_spacing_mm [mm] at construction (`vessel.with_sdf_grid`, ~2 s on CPU; p95 error 0.05 mm
-        near the wall), ~50x cheaper per query on CPU, but not yet validated by the stability runs
-        (docs/physics.md, "Stability").
+        else the exact round-cone union); "grid" samples it (with the ostium fillet) onto a trilinear grid of
+        spacing sdf_grid_spacing_mm [mm] at construction (`vessel.with_sdf_grid`, a few seconds on CPU), ~50x
+        cheaper per query and the whole step 6x faster on CPU. Stress-tested on the CPU only (docs/physics.md,
+        "The grid SDF"): at 0.5 mm no failure in 8,000 random steps, at 1 mm 47.
       ostium_fillet_mm: radius [mm] over which the lumen the wire sees rounds the edges where branches meet
         (`vessel.sdf_filleted`; 0: the plain union, whose ostium lips are knife edges). Applies to the analytic
-        ("tree") SDF of trees without a grid. Measured (docs/training.md): with the knife edges a J-tip pushed at
-        the left carotid's ostium hooked the lip, and wall forces and penetrations were several times larger.
+        ("tree") SDF of trees without a grid and to the grid `sdf="grid"` builds (not to a tree's own grid).
+        Measured (docs/training.md): with the knife edges a J-tip pushed at the left carotid's ostium hooked
+        the lip, and wall forces and penetrations were several times larger.
       lao_rad, cran_rad: C-arm orientation [rad] (see `anatomy.projection`).
       Domain randomisation (off at the defaults):
       stiffness_scale_range: per-environment bending stiffness scale, uniform in [lo, hi].
@@ -94,7 +95,7 @@ class NavigationConfig:
     d_min_mm: float = 0.5
     max_penetration_mm: float = 1.0
     sdf: str = "tree"
-    sdf_grid_spacing_mm: float = 1.0
+    sdf_grid_spacing_mm: float = 0.5
     ostium_fillet_mm: float = 6.0
     lao_rad: float = 0.0
     cran_rad: float = 0.0
@@ -179,7 +180,8 @@ class NavigationEnv(Env):
         if config.sdf not in ("grid", "tree"):
             raise ValueError(f'NavigationConfig.sdf={config.sdf!r}: use "grid" or "tree"')
         if config.sdf == "grid" and vessel_tree.grid is None:
-            vessel_tree = vessel.with_sdf_grid(vessel_tree, config.sdf_grid_spacing_mm)
+            vessel_tree = vessel.with_sdf_grid(vessel_tree, config.sdf_grid_spacing_mm,
+                                               fillet_mm=config.ostium_fillet_mm)
         self.banked = vessel_tree.insertion_point_mm.ndim == 2
         self.tree = vessel_tree
         self.n_anatomies = int(vessel_tree.insertion_point_mm.shape[0]) if self.banked else 1
