@@ -50,7 +50,7 @@ def test_each_seed_collects_as_its_own_single_run(toy, tmp_path):
 
 def test_population_resumes_exactly_and_leaves_standard_run_folders(toy, tmp_path):
     env, config, st = toy
-    steps = 4 * config.env_steps_per_chunk
+    steps = 2 * config.env_steps_per_chunk  # (the second chunk updates: learning starts after the first)
     full = train_seeds(env, config, SEEDS, tmp_path / "full", total_env_steps=steps, progress=False,
                        seed_trainer=st)
     train_seeds(env, config, SEEDS, tmp_path / "split", total_env_steps=steps // 2, progress=False,

@@ -1,5 +1,6 @@
 #!/bin/bash
-# Prepared in session 8 (2026-12-13) for the device tool; not yet run.
+# Prepared in session 8 (2026-12-13) for the device tool; not yet run (one try ran a stale archive without
+# --seed-scaling and measured nothing; rebuild gpu_src from HEAD before the call).
 # Run from the repository root with a 'git archive HEAD endojax experiments assets pyproject.toml benchmarks/nmpc_ipopt_reference.json' copy in gpu_src/ and carry [.whl].
 # Issues 4/6: what a population of S seeds in one vmapped program (endojax.agents.seeds) costs on the GPU,
 # on the toy task (paper-sized networks, 4096 envs) and on the guidewire preset (10-segment wire, 2048 envs).
