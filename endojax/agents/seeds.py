@@ -3,8 +3,9 @@
 `make_seed_train(env, config, seeds)` vmaps `make_train`'s `init`, `chunk` and `evaluate` over a
 leading seed axis S of the whole `TrainState` (parameters, optimiser states, replay, environments,
 keys): every seed's collection and updates run in the same compiled program, so S seeds cost one
-program's kernel launches with S times the work in each. (On a GPU a single seed's updates, batches
-of a few hundred sequences, leave most of the card idle; S seeds fill more of it.)
+program's kernel launches with S times the work in each. (Why it should pay on a GPU: one seed's updates,
+batches of a few hundred sequences, leave much of the card idle. Measured so far only on a 2-core CPU,
+where 4 seeds gave 1.13x one seed's throughput: `experiments/bench_train.py --seed-scaling`.)
 
 `train_seeds` is `train` for such a population. Seed `s` is the run `train(env,
 config.replace(seed=s), run_dir / f"seed_{s}")` would make: its collection (environments, policy
