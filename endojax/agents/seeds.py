@@ -140,20 +140,18 @@ class SeedsResult:
     summary: dict
 
 
-def _common_checkpoint_steps(run_dir: Path, seeds: tuple[int, ...]) -> int:
-    """The newest env-step count at which every seed has a checkpoint (a save interrupted between
+def _common_checkpoints(run_dir: Path, seeds: tuple[int, ...]) -> list[Path]:
+    """Per seed, its checkpoint at the newest env-step count every seed has one of (a save interrupted between
     seeds leaves some seeds one checkpoint ahead)."""
-    steps = []
-    for s in seeds:
-        found = {int(ckpt.read_manifest(p)["env_steps"]) for p in ckpt.list_checkpoints(seed_folder(run_dir, s))}
-        steps.append(found)
-    common = set.intersection(*steps) if steps else set()
+    by_steps = [{int(ckpt.read_manifest(p)["env_steps"]): p for p in ckpt.list_checkpoints(seed_folder(run_dir, s))}
+                for s in seeds]
+    common = set.intersection(*(set(d) for d in by_steps))
     if not common:
-        have = {s: sorted(f) for s, f in zip(seeds, steps)}
+        have = {s: sorted(d) for s, d in zip(seeds, by_steps)}
         raise ckpt.CheckpointError(
             f"train_seeds(resume=True): no env-step count has a checkpoint for every seed in {run_dir} "
             f"(per seed: {have}). Resume the seeds one by one with train(), or start a new run directory.")
-    return max(common)
+    return [d[max(common)] for d in by_steps]
 
 
 def _write_curves(run_dir: Path, seeds, summary: dict) -> None:
@@ -226,11 +224,9 @@ def train_seeds(
     if resume:
         if run_dir is None:
             raise ValueError("train_seeds(resume=True) needs run_dir.")
-        steps = _common_checkpoint_steps(run_dir, seeds)
+        paths = _common_checkpoints(run_dir, seeds)
         restored = []
-        for i, (s, c) in enumerate(zip(seeds, configs)):
-            path = next(p for p in ckpt.list_checkpoints(seed_folder(run_dir, s))
-                        if int(ckpt.read_manifest(p)["env_steps"]) == steps)
+        for i, (path, c) in enumerate(zip(paths, configs)):
             one, manifest = ckpt.restore_checkpoint(path, unstack(state, i), config=c, env_info=env_info)
             restored.append(one)
             wall_offset = max(wall_offset, float(manifest.get("wall_clock_s", 0.0)))
