@@ -1,5 +1,6 @@
 #!/bin/bash
-# Prepared in session 8 (2026-12-13) for the device tool; not yet run.
+# Prepared in session 8 (2026-12-13) for the device tool; ran in session 9 on an H200 (T1=185 T2=185: the
+# throughput part ran out of time after its grid row at 4096; env_nvidia-h200__grid.md, env_nvidia-h200__stress_grid.md).
 # Run from the repository root with a 'git archive HEAD endojax experiments assets pyproject.toml benchmarks/nmpc_ipopt_reference.json' copy in gpu_src/ and carry [.whl].
 # Issue 3: the grid SDF after its gradient fix (docs/physics.md, "The grid SDF"): the GPU stress (the analytic
 # SDF had 6 failures in 1,024,000 steps on an H100) and the throughput against the analytic SDF.

@@ -1,5 +1,8 @@
 #!/bin/bash
-# Prepared in sessions 5-6 (2026-12-13) for the device tool; NEVER RAN: no GPU was lent in either session.
+# Prepared in sessions 5-6 (2026-12-13) for the device tool; first ran in session 9 on an H200 (TMO=480: the ablation
+# took 315 s and the trajectory study 318 s, 278 s of each the rollout's compile; compare_anatomies with its
+# generalisation row ran past 480 s, 315 s without it). Results come back as one tar ($OUT/results.tgz): the
+# device returns at most 8 files.
 # Run from the repository root with a 'git archive HEAD endojax experiments assets pyproject.toml benchmarks/nmpc_ipopt_reference.json' copy in gpu_src/ and carry [.whl].
 # Issue 6 full runs, call C: the three experiments concurrently from the trained runs.
 set -u
@@ -8,6 +11,7 @@ export PYTHONPATH=/tmp/site:$PWD/gpu_src:$PWD/gpu_src/experiments PYTHONUNBUFFER
 export XLA_FLAGS=--xla_gpu_autotune_level=0 XLA_PYTHON_CLIENT_MEM_FRACTION=0.3
 ROOT=$PWD
 RR=$ROOT/runs/experiments/full
+O=$OUT; OUT=/tmp/eval3_out
 mkdir -p $ROOT/.jax_cache $OUT/r
 cd gpu_src && ln -sfn $ROOT/.jax_cache .jax_cache
 nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/r/gpu.txt
@@ -20,3 +24,4 @@ SAC=$P/sac/policy; DDPG=$P/ddpg/policy; ls $SAC $DDPG
 wait
 for f in compare ablation trajectory; do echo "== $f"; grep -v "^\s*$" $OUT/r/$f.log | grep -vE "^\s+(Page|Volunt|Invol|Swaps|File sys|Socket|Signals|Average|Exit|Minor|Major|Percent|System time|User time|Command)" | tail -25 | cut -c1-300; done
 cat $OUT/r/gpu.txt
+tar -czf $O/results.tgz -C $OUT r

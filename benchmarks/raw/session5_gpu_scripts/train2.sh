@@ -1,5 +1,7 @@
 #!/bin/bash
-# Prepared in sessions 5-6 (2026-12-13) for the device tool; NEVER RAN: no GPU was lent in either session.
+# Prepared in sessions 5-6 (2026-12-13) for the device tool; first ran in session 9 on an H200
+# (BUDGET=400 TMO=500 STEPS=2000000: 917,504 env steps each in 440 s; benchmarks/raw/gpu_h200_session9_2026-12-13/).
+# The device returns at most 8 files, 2 folders deep: the policies come back as one tar split in 15 MB parts.
 # Run from the repository root with a 'git archive HEAD endojax experiments assets pyproject.toml benchmarks/nmpc_ipopt_reference.json' copy in gpu_src/ and carry [.whl].
 # Issue 6 full runs, call A/B: train (or resume) SAC and DDPG concurrently on one GPU.
 set -u
@@ -7,6 +9,7 @@ set -u
 export PYTHONPATH=/tmp/site:$PWD/gpu_src:$PWD/gpu_src/experiments PYTHONUNBUFFERED=1
 export XLA_FLAGS=--xla_gpu_autotune_level=0 XLA_PYTHON_CLIENT_MEM_FRACTION=0.45
 ROOT=$PWD
+O=$OUT; OUT=/tmp/train2_out
 mkdir -p $ROOT/.jax_cache $ROOT/runs/experiments/full $OUT/r
 cd gpu_src && ln -sfn $ROOT/.jax_cache .jax_cache
 nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/r/gpu.txt
@@ -24,9 +27,11 @@ for a in sac ddpg; do
 done
 # Export each run's latest checkpoint (finished or not) and send the policies back (small; the replay is not).
 for a in sac ddpg; do
-  ( [ -f $ROOT/runs/experiments/full/$a/policy/policy.json ] || timeout 50 python3 -c "from endojax.evaluation import load_policy_params as l; l('$ROOT/runs/experiments/full/$a', export_dir='$ROOT/runs/experiments/full/$a/policy')" 2>&1 | tail -2
-    mkdir -p $OUT/r/policies/$a && cp -r $ROOT/runs/experiments/full/$a/policy $OUT/r/policies/$a/ ) &
+  ( [ -f $ROOT/runs/experiments/full/$a/policy/policy.json ] || timeout 50 python3 -c "from endojax.evaluation import load_policy_params as l; l('$ROOT/runs/experiments/full/$a', export_dir='$ROOT/runs/experiments/full/$a/policy')" 2>&1 | tail -2 ) &
 done
 wait
-du -sh $OUT/r/policies/*; ls -la $ROOT/runs/experiments/full/*/
+# Here: cat pol.tgz.* | tar -xzf - -C runs/gpu_policies (then eval3.sh with carry runs/gpu_policies).
+(cd $ROOT/runs/experiments/full && tar -cf - */policy */metrics.jsonl | gzip -1 | split -b 15000000 - $O/pol.tgz.)
+ls -la $O; ls -la $ROOT/runs/experiments/full/*/
 cat $OUT/r/gpu.txt
+tar -czf $O/logs.tgz -C $OUT r
