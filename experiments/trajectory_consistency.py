@@ -108,6 +108,9 @@ def _figures(out, methods, env):
     from matplotlib.colors import LogNorm
 
     colours = {"RL": "tab:orange", "RL + NMPC": "tab:blue"}
+    # One box for both panels, so that their spreads compare by eye (matplotlib fits each to its own data).
+    every = np.concatenate([t[:ln] for m in methods.values() for t, ln in zip(m["_tips"], m["_lens"])])
+    box_lo, box_hi = every.min(0) - 2.0, every.max(0) + 2.0
     fig = plt.figure(figsize=(11, 5))
     for j, (name, m) in enumerate(methods.items()):
         ax = fig.add_subplot(1, 2, j + 1, projection="3d")
@@ -117,6 +120,9 @@ def _figures(out, methods, env):
         ax.plot(mean[:, 0], mean[:, 2], mean[:, 1], color="k", lw=2.0, label="mean")
         ax.scatter(*mean[0, [0, 2, 1]], color="g", s=40, marker="o", label="start")
         ax.scatter(*mean[-1, [0, 2, 1]], color="r", s=40, marker="s", label="mean end")
+        ax.set_xlim(box_lo[0], box_hi[0])
+        ax.set_ylim(box_lo[2], box_hi[2])
+        ax.set_zlim(box_lo[1], box_hi[1])
         ax.set_xlabel("x (mm)")
         ax.set_ylabel("z (mm)")
         ax.set_zlabel("y (mm)")
