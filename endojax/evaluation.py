@@ -568,9 +568,11 @@ def _presets() -> dict:
         # 2048 envs, 3M env steps; it learned the LCCA alone in 1.2M steps on an H200,
         # benchmarks/train_gpu-arch-10seg-lccafix_*) with the three targets.
         env_kw=(("max_steps", 200), ("n_body", 6), ("n_tip", 4)) + MILD_RANDOMISATION,
+        # stagger_episode_starts: the first full run's 2048 envs reset together and its logged success
+        # swung 20% <-> 95% between chunks (docs/experiments.md).
         train=train_preset("gpu", num_envs=2048, episode_length=200, replay_capacity_episodes=20_000,
                            total_env_steps=3_000_000, eval_episodes=50, eval_every_chunks=10,
-                           checkpoint_every_chunks=8),
+                           checkpoint_every_chunks=8, stagger_episode_starts=True),
         episodes=50, rollouts=20, block=600, lambdas=tuple(round(0.1 * i, 1) for i in range(11)),
         # trainer_eval=False: the trainer's two evaluation programs would add minutes of GPU compile
         # per algorithm; the experiments evaluate with their own rollouts (metrics.jsonl is still written).

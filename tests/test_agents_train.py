@@ -87,6 +87,24 @@ def test_collected_sequences_respect_episode_boundaries(toy):
     assert float(metrics["episodes"]) >= ended.sum() > 0
 
 
+def test_staggered_starts_end_each_first_episode_early_by_truncation(toy):
+    env, config, trainer = toy
+    assert np.all(np.asarray(trainer.init(jax.random.PRNGKey(1)).collector.episode_step) == 0)
+    staggered = make_train(env, config.replace(stagger_episode_starts=True)).init(jax.random.PRNGKey(1))
+    u = np.asarray(staggered.collector.episode_step)
+    assert np.all((u >= 0) & (u < config.episode_length)) and len(np.unique(u)) >= config.num_envs // 2
+    # Only the collector differs (so the default trainer's compiled chunk runs it).
+    state, _ = trainer.chunk(staggered)
+    n, N = int(state.replay.size), config.num_envs
+    first = np.asarray(state.replay.data["is_first"][:n]).reshape(-1, N, config.unroll_length)
+    per_env = np.concatenate(list(first), axis=1)  # (N, unrolls x T): each env's steps in order
+    ends = np.array([np.flatnonzero(f[1:])[0] + 1 for f in per_env])  # length of each first episode
+    # Uniform random actions (the whole chunk) rarely reach the target: nearly every first
+    # episode is cut at the time limit minus its offset, none later.
+    assert np.all(ends <= config.episode_length - u)
+    assert np.mean(ends == config.episode_length - u) >= 0.75
+
+
 def test_resume_is_bit_identical_to_uninterrupted_training(toy, tmp_path):
     env, config, trainer = toy
     steps = 4 * config.env_steps_per_chunk

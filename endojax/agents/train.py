@@ -119,6 +119,12 @@ class TrainConfig:
         episodes ending in that unroll (T times fewer resets for environments whose reset
         is expensive; an env ending two episodes in one unroll restarts twice from the
         same state, rare when episodes are much longer than the unroll).
+      stagger_episode_starts: start each environment's first episode at a random step of
+        its time limit (uniform in [0, episode_length)), so that it ends early by truncation
+        (bootstrapped) and the envs' episodes are out of step from the start. Without it
+        thousands of envs reset together and each chunk's finished episodes are mostly the
+        short (successful) or mostly the long (timed-out) ones: the logged success swung
+        between 20% and 95% from chunk to chunk in the first full experiment run (H200).
     Schedule and bookkeeping:
       total_env_steps: length of the run.
       unrolls_per_chunk: unrolls per jitted chunk (Python runs between chunks).
@@ -172,6 +178,7 @@ class TrainConfig:
     random_actions_env_steps: int = 10_000
     normalize_observations: bool = False
     reset_mode: str = "step"
+    stagger_episode_starts: bool = False
 
     total_env_steps: int = 20_000_000
     unrolls_per_chunk: int = 10
@@ -644,7 +651,8 @@ def make_train(env: Env, config: TrainConfig) -> Trainer:
             env_state=env_state,
             carry=networks.initial_carry((N,)),
             is_first=jnp.ones((N,), jnp.float32),
-            episode_step=jnp.zeros((N,), jnp.int32),
+            episode_step=(jax.random.randint(jax.random.fold_in(k_env, 1), (N,), 0, cfg.episode_length)
+                          if cfg.stagger_episode_starts else jnp.zeros((N,), jnp.int32)),
             episode_return=jnp.zeros((N,), jnp.float32),
             tail=tail if B > 0 else {},
             tail_carry=networks.initial_carry((N,)),
