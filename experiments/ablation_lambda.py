@@ -5,7 +5,7 @@
     python experiments/ablation_lambda.py --out results/ablation_lambda/full
 
 Every row is evaluated on the same episodes (identical reset keys, so identical initial
-conditions), deterministic policy (tanh of the mean), target --target (default lcca) on the
+conditions), deterministic policy (tanh of the mean; --sampled: sampled in every row), target --target (default lcca) on the
 default arch; the rows are the plain policy ("RL only", no refinement) and RL + NMPC at each
 lambda of the grid (full: 0.0, 0.1, ..., 1.0; quick: 0, 0.1, 0.5, 1). All rows x episodes run as
 the lanes of one compiled rollout (endojax.evaluation), lambda being a per-lane input.
@@ -39,6 +39,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     E.add_common_args(ap)
     ap.add_argument("--target", default="lcca", choices=E.TARGETS)
+    ap.add_argument("--sampled", action="store_true",
+                    help="sample the policy (tanh(mean + std * eps)) in every row instead of tanh(mean); the same "
+                         "compiled program, so a second run hits the compilation cache")
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
     preset, env = E.setup(args)
@@ -52,7 +55,9 @@ def main(argv=None):
     lambdas = list(preset.lambdas)
     keys = E.keys_for_target(env, args.target, n_ep, args.seed)
     rows = [("RL only", False, 0.0)] + [(f"lambda={lam:.1f}", True, lam) for lam in lambdas]
-    lanes = E.concat_lanes(*[E.make_lanes(keys, refine_on=on, lambda_mpc=lam) for _, on, lam in rows])
+    # (sampled: every row draws the same policy noise, fold_in(reset key, 1), so rows differ by lambda alone)
+    lanes = E.concat_lanes(*[E.make_lanes(keys, stochastic=args.sampled, refine_on=on, lambda_mpc=lam)
+                             for _, on, lam in rows])
     ncfg = E.nmpc_config_for_env(env, **dict(preset.nmpc_kw))
     ev = E.make_evaluator(env, pol.spec, ncfg, block=preset.block, record=True)
     res = ev.run(pol.params, lanes)
@@ -72,7 +77,7 @@ def main(argv=None):
     _heatmap(out / "lambda_heatmap.png", lambdas, scores)
     result = {
         "experiment": EXPERIMENT, "mode": preset.name, "target": args.target, "episodes_per_row": n_ep,
-        "seed": args.seed, "deterministic_policy": True, "lambdas": lambdas, "rows": table,
+        "seed": args.seed, "deterministic_policy": not args.sampled, "lambdas": lambdas, "rows": table,
         "normalised_scores": {k: v.tolist() for k, v in scores.items()},
         "per_episode": {k: np.asarray(v).tolist() for k, v in res.items() if k not in ("tip_mm", "tip_xy")},
         "policy": prov, "nmpc_config": ncfg.__dict__, "env": {"kw": dict(preset.env_kw), "targets": E.TARGETS},
@@ -112,11 +117,13 @@ def _markdown(r: dict) -> str:
     lines = [
         f"# Refinement-weight ablation ({r['mode']})", "",
         f"Target {r['target'].upper()} on the default arch, {r['episodes_per_row']} episodes per row from identical "
-        f"reset keys (seed {r['seed']}), deterministic policy. Hardware: {hw['device']} ({hw['cpu']}, "
+        f"reset keys (seed {r['seed']}), "
+        + ("deterministic policy" if r["deterministic_policy"] else "sampled policy (tanh(mean + std * eps))")
+        + f". Hardware: {hw['device']} ({hw['cpu']}, "
         f"{hw['cpu_count']} cores), jax {hw['jax']}; wall clock {r['wall_clock_s']:.0f} s "
         f"(rollout compile + first block {r['compile_plus_first_block_s']:.0f} s). Policy: `{r['policy']['source']}`.", "",
         "| row | success | steps (successes) | path ratio | return | intervention (R-norm) | |dv| mm/s | "
-        "|domega| rad/s | boundary viol. (episodes) | near-wall steps | wall force mean / max (uN) | failures |",
+        "|domega| rad/s | tip near wall (episodes) | near-wall steps | wall force mean / max (uN) | failures |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in r["rows"]:

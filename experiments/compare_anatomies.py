@@ -17,7 +17,9 @@ Evaluation: per target, the same episodes (reset keys) for every method, determi
 50 episodes (quick: 3). Table as in the paper: success k/n, steps of successful episodes
 mean +- std, path ratio mean +- std, reward (episode return) mean +- std; aggregated success rate,
 relative step reduction of ours against each baseline and Welch's t-test p-values on the steps of
-successful episodes (scipy). Generalisation row: the same policies on generated arches of seeds
+successful episodes (scipy). The same episodes again with the SAC policy sampled, unrefined and
+refined ("SAC sampled", "Ours sampled": `table_sampled`, `aggregate_sampled`), in the same compiled
+program. Generalisation row: the same policies on generated arches of seeds
 never used in training (types I, II, IV), episodes spread over the three targets.
 """
 
@@ -47,6 +49,10 @@ PUBLISHED = {
     "headline": {"ours_success_above": 0.96, "step_reduction": 0.293, "welch_p_below": 0.003},
 }
 METHODS = ("SAC", "DDPG", "Ours")
+# The same SAC policy sampled (tanh(mean + std * eps)) instead of tanh(mean), unrefined and refined:
+# the paper's 50 episodes "with identical initialization conditions" have a spread of steps, which a
+# deterministic policy in a deterministic simulator would not give. (DDPG's actor is deterministic.)
+SAMPLED = ("SAC sampled", "Ours sampled")
 
 
 def main(argv=None):
@@ -83,11 +89,15 @@ def main(argv=None):
         ev_sac = E.make_evaluator(env_, pols["sac"].spec, ncfg, block=preset.block, record=True)
         ev_ddpg = E.make_evaluator(env_, pols["ddpg"].spec, None, block=preset.block)
         evaluators.extend([ev_sac, ev_ddpg])
-        lanes = E.concat_lanes(E.make_lanes(allkeys, refine_on=False), E.make_lanes(allkeys, refine_on=True, lambda_mpc=lam))
+        # One program for the four SAC rows: deterministic and sampled, each unrefined and refined
+        # (the sampled rows share their policy keys, so refined and unrefined see the same noise).
+        lanes = E.concat_lanes(*(E.make_lanes(allkeys, stochastic=sto, refine_on=on, lambda_mpc=lam if on else 0.0)
+                                 for sto in (False, True) for on in (False, True)))
         r_sac = ev_sac.run(pols["sac"].params, lanes)
         r_ddpg = ev_ddpg.run(pols["ddpg"].params, E.make_lanes(allkeys))
         m = len(allkeys)
-        split = {"SAC": (r_sac, 0), "Ours": (r_sac, m), "DDPG": (r_ddpg, 0)}
+        split = {"SAC": (r_sac, 0), "Ours": (r_sac, m), "SAC sampled": (r_sac, 2 * m), "Ours sampled": (r_sac, 3 * m),
+                 "DDPG": (r_ddpg, 0)}
         per = {}
         for name, (r, off) in split.items():
             per[name] = {}
@@ -102,8 +112,10 @@ def main(argv=None):
         "experiment": EXPERIMENT, "mode": preset.name, "episodes_per_target": n_ep, "seed": args.seed,
         "lambda_mpc": lam, "deterministic_policies": True, "targets": E.TARGETS, "table": table,
         "aggregate": _aggregate(per), "generalisation": None,
+        "table_sampled": {t: {name: E.summarize(per[name][t]) for name in SAMPLED} for t in E.TARGETS},
+        "aggregate_sampled": _aggregate_sampled(per),
         "per_episode": {name: {t: {k: v.tolist() for k, v in per[name][t].items() if k not in ("tip_mm", "tip_xy")}
-                               for t in E.TARGETS} for name in METHODS},
+                               for t in E.TARGETS} for name in METHODS + SAMPLED},
         "policies": prov, "nmpc_config": ncfg.__dict__, "env": {"kw": dict(preset.env_kw), "targets": E.TARGETS},
         "hardware": E.hardware(), "published": PUBLISHED, "command": sys.argv,
     }
@@ -153,6 +165,19 @@ def _aggregate(per: dict) -> dict:
     return out
 
 
+def _aggregate_sampled(per: dict) -> dict:
+    """Success of the sampled SAC policy, unrefined and refined, and the refined one's step reduction."""
+    s, steps = {}, {}
+    for name in SAMPLED:
+        ok = np.concatenate([per[name][t]["success"] for t in E.TARGETS])
+        s[name] = M.success_rate(ok)
+        steps[name] = M.steps_of_successes(np.concatenate([per[name][t]["steps"] for t in E.TARGETS]), ok)
+    ms = {name: M.mean_std(steps[name]) for name in SAMPLED}
+    return {"success": s, "steps_success": ms,
+            "step_reduction": M.relative_reduction(ms["Ours sampled"]["mean"], ms["SAC sampled"]["mean"]),
+            "welch_steps": M.welch_t_test(steps["Ours sampled"], steps["SAC sampled"])}
+
+
 def _figure(path, table):
     from endojax import figures  # noqa: F401  (Agg backend)
     import matplotlib.pyplot as plt
@@ -193,7 +218,7 @@ def _markdown(r: dict) -> str:
             "| steps | " + " | ".join(_row(table, "steps_success", lambda s, t, m: E.fmt_ms(s, 2))) + " |",
             "| path ratio | " + " | ".join(_row(table, "path_ratio", lambda s, t, m: E.fmt_ms(s, 3))) + " |",
             "| reward | " + " | ".join(_row(table, "return", lambda s, t, m: E.fmt_ms(s, 3))) + " |",
-            "| boundary viol. | " + " | ".join(_row(table, "boundary_violation_rate", lambda s, t, m: f"{100 * s:.0f}%")) + " |",
+            "| tip near wall (episodes) | " + " | ".join(_row(table, "boundary_violation_rate", lambda s, t, m: f"{100 * s:.0f}%")) + " |",
             "| sim. failures | " + " | ".join(_row(table, "failure_rate", lambda s, t, m: f"{100 * s:.0f}%")) + " |",
             "| wall force mean (uN) | " + " | ".join(_row(table, "wall_force_mean_un", lambda s, t, m: f"{s['mean']:.0f}")) + " |",
         ]
@@ -219,6 +244,23 @@ def _markdown(r: dict) -> str:
     if r["status"] != "complete":
         lines += [f"**Status: {r['status']}.**", ""]
     lines += table_lines(r["table"]) + ["", "Aggregated:", ""] + agg_lines(r["aggregate"])
+    ts, a_s = r["table_sampled"], r["aggregate_sampled"]
+    lines += ["", "Sampled SAC policy (tanh(mean + std * eps)), the same episodes, unrefined and refined "
+                  "(the paper's identical-start episodes vary, which a deterministic policy would not):", "",
+              "| metric | " + " | ".join(f"{t.upper()} {m}" for t in E.TARGETS for m in SAMPLED) + " |",
+              "|---|" + "---|" * (len(E.TARGETS) * len(SAMPLED)),
+              "| success | " + " | ".join(f"{100 * ts[t][m]['success']['rate']:.0f}% ({ts[t][m]['success']['k']}/"
+                                          f"{ts[t][m]['success']['n']})" for t in E.TARGETS for m in SAMPLED) + " |",
+              "| steps | " + " | ".join(E.fmt_ms(ts[t][m]["steps_success"], 2) for t in E.TARGETS for m in SAMPLED) + " |",
+              "| path ratio | " + " | ".join(E.fmt_ms(ts[t][m]["path_ratio"], 3) for t in E.TARGETS for m in SAMPLED) + " |",
+              "| sim. failures | " + " | ".join(f"{100 * ts[t][m]['failure_rate']:.0f}%" for t in E.TARGETS for m in SAMPLED)
+              + " |", ""]
+    w = a_s["welch_steps"]
+    lines.append("Aggregated, sampled: " + ", ".join(
+        f"{m} {100 * a_s['success'][m]['rate']:.1f}% ({a_s['success'][m]['k']}/{a_s['success'][m]['n']})" for m in SAMPLED)
+        + "; refined vs unrefined: " + (f"{100 * a_s['step_reduction']:.1f}% fewer steps" if np.isfinite(a_s["step_reduction"])
+                                         else "no steps to compare")
+        + f" (Welch p = {w['p']:.3g}; n = {w['n_a']} vs {w['n_b']}).")
     if r["generalisation"] is not None:
         g = r["generalisation"]
         lines += ["", f"## Generalisation: {len(g['arches'])} held-out generated arches (seed {g['seed']})", ""]

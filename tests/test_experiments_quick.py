@@ -100,5 +100,12 @@ def test_compare_anatomies_quick(run_root, tmp_path, experiment_script):
     assert set(agg["success"]) == {"SAC", "DDPG", "Ours"}
     assert agg["success"]["Ours"]["n"] == 3 * preset.episodes
     assert set(agg["welch_steps_vs"]) == {"SAC", "DDPG"}
+    for t in E.TARGETS:
+        assert set(r["table_sampled"][t]) == {"SAC sampled", "Ours sampled"}
+        assert all(s["success"]["n"] == preset.episodes for s in r["table_sampled"][t].values())
+    # Sampling changes the actions: the sampled rows' episodes are not the deterministic ones.
+    pe = r["per_episode"]
+    assert any(pe["SAC sampled"][t]["return"] != pe["SAC"][t]["return"] for t in E.TARGETS)
+    assert r["aggregate_sampled"]["success"]["Ours sampled"]["n"] == 3 * preset.episodes
     assert r["generalisation"] is None and r["status"] == "complete"
     assert "Welch" in (out / "results.md").read_text()
