@@ -6,9 +6,10 @@
 
 Every row is evaluated on the same episodes (identical reset keys, so identical initial
 conditions), deterministic policy (tanh of the mean; --sampled: sampled in every row), target
---target (default lcca) on the default arch; the rows are the plain policy ("RL only", no refinement) and RL + NMPC at each
-lambda of the grid (full: 0.0, 0.1, ..., 1.0; quick: 0, 0.1, 0.5, 1). All rows x episodes run as
-the lanes of one compiled rollout (endojax.evaluation), lambda being a per-lane input.
+--target (default lcca) on the default arch; the rows are the plain policy ("RL only", no
+refinement) and RL + NMPC at each lambda of the grid (full: 0.0, 0.1, ..., 1.0; quick: 0, 0.1,
+0.5, 1). All rows x episodes run as the lanes of one compiled rollout (endojax.evaluation),
+lambda being a per-lane input.
 
 Per row: success rate (k/n), steps of successful episodes (mean +- std), path ratio, return,
 intervention of the refinement (R-norm, |dv| mm/s, |domega| rad/s, per step), boundary
