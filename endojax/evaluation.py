@@ -576,7 +576,14 @@ def _presets() -> dict:
         episodes=50, rollouts=20, block=600, lambdas=tuple(round(0.1 * i, 1) for i in range(11)),
         # trainer_eval=False: the trainer's two evaluation programs would add minutes of GPU compile
         # per algorithm; the experiments evaluate with their own rollouts (metrics.jsonl is still written).
-        lambda_selected=0.1, nmpc_kw=(("d_max_mm", D_MAX_MM), ("v_min_mm_s", NMPC_V_MIN_MM_S)), held_out_arches=16,
+        # The fast solver (NMPCConfig.fast: warm start only, 15 iterations), which docs/nmpc.md names for
+        # rollouts. Against the accurate default, the first full run's SAC policy on CPU (6 episodes each,
+        # lambda 0.1): LSA 6/6 both, 68-78 steps against 62-76; LCCA 0/6 both, no failure and path ratio 0.73
+        # against 2 failures and 0.13-0.28; rollout 1.7x faster, compile 55 s against 75 s
+        # (benchmarks/raw/gpu_h200_session9_2026-12-13/cpu_refined_fast_vs_accurate.txt). That first run used
+        # the accurate default.
+        lambda_selected=0.1, nmpc_kw=tuple(nmpc.FAST_SETTINGS.items())
+        + (("d_max_mm", D_MAX_MM), ("v_min_mm_s", NMPC_V_MIN_MM_S)), held_out_arches=16,
         trainer_eval=False,
         budget_s=400.0,
     )
