@@ -143,17 +143,21 @@ def main(argv=None):
     return result
 
 
+def _pooled(per: dict, names) -> tuple[dict, dict]:
+    """Per method over all targets: ({name: success rate}, {name: steps of the successful episodes})."""
+    success, steps = {}, {}
+    for name in names:
+        s = np.concatenate([per[name][t]["success"] for t in E.TARGETS])
+        success[name] = M.success_rate(s)
+        steps[name] = M.steps_of_successes(np.concatenate([per[name][t]["steps"] for t in E.TARGETS]), s)
+    return success, steps
+
+
 def _aggregate(per: dict) -> dict:
     """Success over all targets, step reduction of ours and Welch tests (steps of successes, pooled)."""
-    out = {"success": {}, "steps_success": {}, "step_reduction_vs": {}, "welch_steps_vs": {},
-           "welch_steps_vs_per_target": {}}
-    steps = {}
-    for name in METHODS:
-        s = np.concatenate([per[name][t]["success"] for t in E.TARGETS])
-        st = np.concatenate([per[name][t]["steps"] for t in E.TARGETS])
-        out["success"][name] = M.success_rate(s)
-        steps[name] = M.steps_of_successes(st, s)
-        out["steps_success"][name] = M.mean_std(steps[name])
+    success, steps = _pooled(per, METHODS)
+    out = {"success": success, "steps_success": {name: M.mean_std(steps[name]) for name in METHODS},
+           "step_reduction_vs": {}, "welch_steps_vs": {}, "welch_steps_vs_per_target": {}}
     for base in ("SAC", "DDPG"):
         out["step_reduction_vs"][base] = M.relative_reduction(out["steps_success"]["Ours"]["mean"],
                                                               out["steps_success"][base]["mean"])
@@ -167,11 +171,7 @@ def _aggregate(per: dict) -> dict:
 
 def _aggregate_sampled(per: dict) -> dict:
     """Success of the sampled SAC policy, unrefined and refined, and the refined one's step reduction."""
-    s, steps = {}, {}
-    for name in SAMPLED:
-        ok = np.concatenate([per[name][t]["success"] for t in E.TARGETS])
-        s[name] = M.success_rate(ok)
-        steps[name] = M.steps_of_successes(np.concatenate([per[name][t]["steps"] for t in E.TARGETS]), ok)
+    s, steps = _pooled(per, SAMPLED)
     ms = {name: M.mean_std(steps[name]) for name in SAMPLED}
     return {"success": s, "steps_success": ms,
             "step_reduction": M.relative_reduction(ms["Ours sampled"]["mean"], ms["SAC sampled"]["mean"]),
@@ -202,25 +202,30 @@ def _figure(path, table):
     plt.close(fig)
 
 
-def _row(table, metric, fmt):
-    return [fmt(table[t][name][metric], t, name) for t in E.TARGETS for name in METHODS]
+def _row(table, metric, fmt, methods=METHODS):
+    return [fmt(table[t][name][metric], t, name) for t in E.TARGETS for name in methods]
 
 
 def _markdown(r: dict) -> str:
     hw, n = r["hardware"], r["episodes_per_target"]
-    head = "| metric | " + " | ".join(f"{t.upper()} {m}" for t in E.TARGETS for m in METHODS) + " |"
-    sep = "|---|" + "---|" * (3 * len(METHODS))
+    def header(methods):
+        return ["| metric | " + " | ".join(f"{t.upper()} {m}" for t in E.TARGETS for m in methods) + " |",
+                "|---|" + "---|" * (len(E.TARGETS) * len(methods))]
 
-    def table_lines(table):
-        return [
-            head, sep,
-            "| success | " + " | ".join(_row(table, "success", lambda s, t, m: f"{100 * s['rate']:.0f}% ({s['k']}/{s['n']})")) + " |",
-            "| steps | " + " | ".join(_row(table, "steps_success", lambda s, t, m: E.fmt_ms(s, 2))) + " |",
-            "| path ratio | " + " | ".join(_row(table, "path_ratio", lambda s, t, m: E.fmt_ms(s, 3))) + " |",
-            "| reward | " + " | ".join(_row(table, "return", lambda s, t, m: E.fmt_ms(s, 3))) + " |",
-            "| tip near wall (episodes) | " + " | ".join(_row(table, "boundary_violation_rate", lambda s, t, m: f"{100 * s:.0f}%")) + " |",
-            "| sim. failures | " + " | ".join(_row(table, "failure_rate", lambda s, t, m: f"{100 * s:.0f}%")) + " |",
-            "| wall force mean (uN) | " + " | ".join(_row(table, "wall_force_mean_un", lambda s, t, m: f"{s['mean']:.0f}")) + " |",
+    head, sep = header(METHODS)
+
+    def table_lines(table, methods=METHODS):
+        def row(label, metric, fmt):
+            return f"| {label} | " + " | ".join(_row(table, metric, lambda s, t, m: fmt(s), methods)) + " |"
+
+        return header(methods) + [
+            row("success", "success", lambda s: f"{100 * s['rate']:.0f}% ({s['k']}/{s['n']})"),
+            row("steps", "steps_success", lambda s: E.fmt_ms(s, 2)),
+            row("path ratio", "path_ratio", lambda s: E.fmt_ms(s, 3)),
+            row("reward", "return", lambda s: E.fmt_ms(s, 3)),
+            row("tip near wall (episodes)", "boundary_violation_rate", lambda s: f"{100 * s:.0f}%"),
+            row("sim. failures", "failure_rate", lambda s: f"{100 * s:.0f}%"),
+            row("wall force mean (uN)", "wall_force_mean_un", lambda s: f"{s['mean']:.0f}"),
         ]
 
     def agg_lines(a):
@@ -246,15 +251,8 @@ def _markdown(r: dict) -> str:
     lines += table_lines(r["table"]) + ["", "Aggregated:", ""] + agg_lines(r["aggregate"])
     ts, a_s = r["table_sampled"], r["aggregate_sampled"]
     lines += ["", "Sampled SAC policy (tanh(mean + std * eps)), the same episodes, unrefined and refined "
-                  "(the paper's identical-start episodes vary, which a deterministic policy would not):", "",
-              "| metric | " + " | ".join(f"{t.upper()} {m}" for t in E.TARGETS for m in SAMPLED) + " |",
-              "|---|" + "---|" * (len(E.TARGETS) * len(SAMPLED)),
-              "| success | " + " | ".join(f"{100 * ts[t][m]['success']['rate']:.0f}% ({ts[t][m]['success']['k']}/"
-                                          f"{ts[t][m]['success']['n']})" for t in E.TARGETS for m in SAMPLED) + " |",
-              "| steps | " + " | ".join(E.fmt_ms(ts[t][m]["steps_success"], 2) for t in E.TARGETS for m in SAMPLED) + " |",
-              "| path ratio | " + " | ".join(E.fmt_ms(ts[t][m]["path_ratio"], 3) for t in E.TARGETS for m in SAMPLED) + " |",
-              "| sim. failures | " + " | ".join(f"{100 * ts[t][m]['failure_rate']:.0f}%" for t in E.TARGETS for m in SAMPLED)
-              + " |", ""]
+                  "(the paper's identical-start episodes vary, which a deterministic policy would not):", ""]
+    lines += table_lines(ts, SAMPLED) + [""]
     w = a_s["welch_steps"]
     lines.append("Aggregated, sampled: " + ", ".join(
         f"{m} {100 * a_s['success'][m]['rate']:.1f}% ({a_s['success'][m]['k']}/{a_s['success'][m]['n']})" for m in SAMPLED)

@@ -541,12 +541,13 @@ def grid_values(tree: VesselTree, origin_mm: np.ndarray, shape: tuple[int, int, 
     else:  # the order of `sdf_filleted`: branches 1, 2, ... smoothly, then the introducer (0) plainly
         branch = np.asarray(tree.seg_branch)[real]
         n_branches = int(branch.max()) + 1
-        per = lambda i: union(real[branch == i])
+
+        def per(i):
+            return union(real[branch == i])
+
         vals = per(1) if n_branches > 1 else per(0)
         for i in range(2, n_branches):
-            other = per(i)
-            h = np.maximum(fillet_mm - np.abs(vals - other), 0.0) / fillet_mm
-            vals = np.minimum(vals, other) - 0.25 * fillet_mm * h * h
+            vals = np.asarray(smooth_min(vals, per(i), fillet_mm), np.float64)
         vals = np.minimum(vals, per(0))
     return np.minimum(vals, band_mm).astype(np.float32)
 
