@@ -514,6 +514,22 @@ D_MAX_MM = 12.0
 # failure (quick run with the env's limits: every "ours" episode failed in its first steps); the
 # 5 ms env no longer fails in a random-action probe, so this may be lifted (docs/experiments.md).
 NMPC_V_MIN_MM_S = 0.0
+# Scale of the NMPC's state weights Q in the experiments (NMPCConfig's Q times this). With the
+# default Q the reference term saturates the refinement from lambda ~0.05 on (intervention at 0.1
+# is 87% of that at 1, 360 solves on env states), so a lambda sweep over [0, 1] mostly measures
+# one controller. Scaling Q by s is the same as mapping lambda to s*lambda/(1 - lambda + s*lambda);
+# 0.03 puts half the authority (the intervention between lambda 0 and 1) at lambda = 0.3, between
+# the paper's "little correction below 0.2" and "MPC-dominated above 0.4": 8% at 0.05, 21% at 0.1,
+# 52% at 0.3, 75% at 0.5 (benchmarks/raw/cpu_session10_2026-12-14/nmpc_authority_vs_lambda.txt).
+NMPC_STATE_WEIGHT_SCALE = 0.03
+
+
+def _experiment_nmpc_kw(**settings) -> tuple:
+    """The experiments' NMPC overrides: `settings` plus d_max, v_min and the scaled state weights."""
+    base = nmpc.NMPCConfig()
+    q = {f: getattr(base, f) * NMPC_STATE_WEIGHT_SCALE
+         for f in ("q_position_per_mm2", "q_velocity_s2_per_mm2", "q_heading_per_rad2")}
+    return tuple({**settings, "d_max_mm": D_MAX_MM, "v_min_mm_s": NMPC_V_MIN_MM_S, **q}.items())
 
 
 @dataclasses.dataclass(frozen=True)
@@ -558,8 +574,8 @@ def _presets() -> dict:
                            update_to_data=1 / 8),
         # The NMPC dominates the CPU rollout time (~10 ms a solve): a short horizon and few iterations.
         episodes=3, rollouts=6, block=16, lambdas=(0.0, 0.1, 0.5, 1.0), lambda_selected=0.1,
-        nmpc_kw=(("horizon", 8), ("outer_iterations", 2), ("inner_iterations", 10), ("homotopy_rounds", 1),
-                 ("homotopy_iterations", 10), ("d_max_mm", D_MAX_MM), ("v_min_mm_s", NMPC_V_MIN_MM_S)),
+        nmpc_kw=_experiment_nmpc_kw(horizon=8, outer_iterations=2, inner_iterations=10, homotopy_rounds=1,
+                                    homotopy_iterations=10),
         held_out_arches=2, trainer_eval=False, budget_s=None,
     )
     full = ExperimentPreset(
@@ -582,8 +598,8 @@ def _presets() -> dict:
         # against 2 failures and 0.13-0.28; rollout 1.7x faster, compile 55 s against 75 s
         # (benchmarks/raw/gpu_h200_session9_2026-12-13/cpu_refined_fast_vs_accurate.txt). That first run used
         # the accurate default.
-        lambda_selected=0.1, nmpc_kw=tuple(nmpc.FAST_SETTINGS.items())
-        + (("d_max_mm", D_MAX_MM), ("v_min_mm_s", NMPC_V_MIN_MM_S)), held_out_arches=16,
+        # The first full run also used the default (unscaled) state weights.
+        lambda_selected=0.1, nmpc_kw=_experiment_nmpc_kw(**nmpc.FAST_SETTINGS), held_out_arches=16,
         trainer_eval=False,
         budget_s=400.0,
     )
