@@ -18,12 +18,13 @@ nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/r/gpu.txt
 T=${TMO:-560}  # compare_anatomies with its generalisation row: more than 480 s (session 9)
 P=$RR; [ -f $RR/sac/policy/policy.json ] || P=$ROOT/runs/gpu_policies
 SAC=$P/sac/policy; DDPG=$P/ddpg/policy; ls $SAC $DDPG
-( /usr/bin/time -v timeout $T python3 experiments/compare_anatomies.py --checkpoint $SAC --checkpoint-ddpg $DDPG ${CMPARGS:-} --out $OUT/r/compare_anatomies > $OUT/r/compare.log 2>&1 ) &
+W=${WHICH:-compare ablation trajectory}  # which studies (e.g. WHICH=compare CMPARGS=--skip-generalisation TMO=330)
+[[ $W == *compare* ]] && ( /usr/bin/time -v timeout $T python3 experiments/compare_anatomies.py --checkpoint $SAC --checkpoint-ddpg $DDPG ${CMPARGS:-} --out $OUT/r/compare_anatomies > $OUT/r/compare.log 2>&1 ) &
 # The sampled ablation runs the deterministic one's program again: from the compilation cache.
-( /usr/bin/time -v timeout $T python3 experiments/ablation_lambda.py --checkpoint $SAC --out $OUT/r/ablation_lambda > $OUT/r/ablation.log 2>&1;
+[[ $W == *ablation* ]] && ( /usr/bin/time -v timeout $T python3 experiments/ablation_lambda.py --checkpoint $SAC --out $OUT/r/ablation_lambda > $OUT/r/ablation.log 2>&1;
   timeout 120 python3 experiments/ablation_lambda.py --checkpoint $SAC --sampled --out $OUT/r/ablation_lambda_sampled >> $OUT/r/ablation.log 2>&1 ) &
-( /usr/bin/time -v timeout $T python3 experiments/trajectory_consistency.py --checkpoint $SAC --out $OUT/r/trajectory_consistency > $OUT/r/trajectory.log 2>&1 ) &
+[[ $W == *trajectory* ]] && ( /usr/bin/time -v timeout $T python3 experiments/trajectory_consistency.py --checkpoint $SAC --out $OUT/r/trajectory_consistency > $OUT/r/trajectory.log 2>&1 ) &
 wait
-for f in compare ablation trajectory; do echo "== $f"; grep -v "^\s*$" $OUT/r/$f.log | grep -vE "^\s+(Page|Volunt|Invol|Swaps|File sys|Socket|Signals|Average|Exit|Minor|Major|Percent|System time|User time|Command)" | tail -25 | cut -c1-300; done
+for f in $W; do echo "== $f"; grep -v "^\s*$" $OUT/r/$f.log | grep -vE "^\s+(Page|Volunt|Invol|Swaps|File sys|Socket|Signals|Average|Exit|Minor|Major|Percent|System time|User time|Command)" | tail -25 | cut -c1-300; done
 cat $OUT/r/gpu.txt
 tar -czf $O/results.tgz -C $OUT r
