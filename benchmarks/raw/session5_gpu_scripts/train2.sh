@@ -1,6 +1,8 @@
 #!/bin/bash
 # Prepared in sessions 5-6 (2026-12-13) for the device tool; first ran in session 9 on an H200
 # (side by side, as PAR=1 now: BUDGET=400 TMO=500 STEPS=2000000, 917,504 env steps each in 440 s; benchmarks/raw/gpu_h200_session9_2026-12-13/).
+# Session 10 on an H100 (BUDGET_sac=240 TMO_sac=265 BUDGET_ddpg=140 TMO_ddpg=160): SAC 1,048,576 env steps in 246 s
+# (4.5k/s), DDPG killed by its TMO while writing the budget-end checkpoint (~18 s with the replay): keep TMO >= BUDGET + 30.
 # The device returns at most 8 files, 2 folders deep: the policies come back as one tar split in 15 MB parts.
 # Run from the repository root with a 'git archive HEAD endojax experiments assets pyproject.toml benchmarks/nmpc_ipopt_reference.json' copy in gpu_src/ and carry [.whl].
 # Issue 6 full runs, call A/B: train (or resume) SAC, then DDPG (BUDGET and TMO per algorithm; e.g. BUDGET=230 TMO=270),
@@ -20,6 +22,7 @@ nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/r/gpu.txt
 for a in ${ALGOS:-sac ddpg}; do
   # per-algorithm time box: BUDGET_sac / BUDGET_ddpg (TMO_sac / TMO_ddpg), else BUDGET (TMO)
   B=$(eval echo \${BUDGET_$a:-${BUDGET:-450}}); T=$(eval echo \${TMO_$a:-${TMO:-540}})
+  [ "$T" -lt $((B + 30)) ] && { echo "TMO_$a $T < BUDGET + 30 s (the budget-end checkpoint): using $((B + 30))"; T=$((B + 30)); }
   ( /usr/bin/time -v timeout $T python3 experiments/compare_anatomies.py --train-only --algo $a --budget-s $B --total-env-steps ${STEPS:-2000000} \
       --run-root $ROOT/runs/experiments/full --out $OUT/r/train_$a > $OUT/r/train_$a.log 2>&1 ) &
   [ $PAR = 1 ] && sleep 2 || wait
