@@ -150,3 +150,45 @@ def test_command_line_overrides_reach_the_preset_and_the_trainer(monkeypatch, tm
     args = ap.parse_args(["--quick", "--no-cache", "--run-root", str(tmp_path)])
     E.provide_policy("sac", args, preset, env)
     assert seen["config"].total_env_steps == preset.train.total_env_steps != 96
+
+
+def test_experiments_state_weight_scale_spreads_the_refinement_authority():
+    """With NMPCConfig's Q the reference saturates the refinement from small lambda on; the experiments'
+    Q x NMPC_STATE_WEIGHT_SCALE leaves lambda = 0.1 mostly to the intent and lets the authority grow with
+    lambda (synthetic tip states near an arch-like path; docs/experiments.md has the env-state study)."""
+    from endojax.control import kinematic, nmpc
+
+    rng = np.random.default_rng(0)
+    n = 48
+    ang = np.linspace(0.0, np.pi, 32)
+    path = np.stack([40.0 * np.cos(ang), 40.0 * np.sin(ang)], -1).astype(np.float32)  # mm
+    a = rng.uniform(0.2, 2.6, n)
+    off = rng.uniform(-10.0, 10.0, n)  # mm from the centreline
+    pos = np.stack([(40.0 + off) * np.cos(a), (40.0 + off) * np.sin(a)], -1)
+    heading = a + np.pi / 2 + rng.uniform(-1.5, 1.5, n)
+    x0 = np.concatenate([pos, np.zeros((n, 2)), heading[:, None]], -1).astype(np.float32)
+    u_rl = np.stack([rng.uniform(0.0, 35.0, n), rng.uniform(-3.14, 3.14, n)], -1).astype(np.float32)
+
+    def shares(kw):
+        cfg = nmpc.default_config(**kw)
+        w0 = nmpc.cost_weights(cfg, jnp.float32)
+
+        def one(x, u, lam):
+            xr = kinematic.reference_trajectory(x, jnp.asarray(path), cfg.horizon, cfg.dt_s, cfg.v_ref_mm_s)
+            return nmpc.solve(cfg, x, u, xr, jnp.asarray(path), None, w0._replace(lambda_mpc=lam)).u[0]
+
+        f = jax.jit(jax.vmap(one, in_axes=(0, 0, None)))
+        norm = {}
+        for lam in (0.0, 0.1, 0.5, 1.0):
+            d = np.asarray(f(x0, u_rl, jnp.float32(lam))) - u_rl
+            norm[lam] = float(np.mean(np.sqrt(np.sum(np.asarray(w0.r) * d * d, -1))))
+        span = norm[1.0] - norm[0.0]
+        assert span > 0.1, norm  # lambda = 1 ignores the intent: far from the projected intent
+        return {lam: (norm[lam] - norm[0.0]) / span for lam in (0.1, 0.5)}
+
+    kw = dict(E.experiment_preset(False).nmpc_kw)
+    scaled = shares(kw)
+    unscaled = shares({k: v for k, v in kw.items() if not k.startswith("q_")})
+    # Measured: unscaled 0.66 at lambda 0.1 (0.91 at 0.5); scaled 0.16 at 0.1, 0.53 at 0.5.
+    assert unscaled[0.1] > 0.5, unscaled
+    assert scaled[0.1] < 0.35 and scaled[0.5] > scaled[0.1] + 0.2, scaled
