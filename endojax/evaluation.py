@@ -597,8 +597,7 @@ def _presets() -> dict:
         # lambda 0.1): LSA 6/6 both, 68-78 steps against 62-76; LCCA 0/6 both, no failure and path ratio 0.73
         # against 2 failures and 0.13-0.28; rollout 1.7x faster, compile 55 s against 75 s
         # (benchmarks/raw/gpu_h200_session9_2026-12-13/cpu_refined_fast_vs_accurate.txt). That first run used
-        # the accurate default.
-        # The first full run also used the default (unscaled) state weights.
+        # the accurate default and the unscaled state weights.
         lambda_selected=0.1, nmpc_kw=_experiment_nmpc_kw(**nmpc.FAST_SETTINGS), held_out_arches=16,
         trainer_eval=False,
         budget_s=400.0,

@@ -208,11 +208,10 @@ def _row(table, metric, fmt, methods=METHODS):
 
 def _markdown(r: dict) -> str:
     hw, n = r["hardware"], r["episodes_per_target"]
+
     def header(methods):
         return ["| metric | " + " | ".join(f"{t.upper()} {m}" for t in E.TARGETS for m in methods) + " |",
                 "|---|" + "---|" * (len(E.TARGETS) * len(methods))]
-
-    head, sep = header(METHODS)
 
     def table_lines(table, methods=METHODS):
         def row(label, metric, fmt):
@@ -264,7 +263,7 @@ def _markdown(r: dict) -> str:
         lines += ["", f"## Generalisation: {len(g['arches'])} held-out generated arches (seed {g['seed']})", ""]
         lines += table_lines(g["per_target"]) + [""] + agg_lines(g)
     p = r["published"]
-    lines += ["", "## Published (the method's paper, per-anatomy table, 50 episodes each)", "", head, sep,
+    lines += ["", "## Published (the method's paper, per-anatomy table, 50 episodes each)", "", *header(METHODS),
               "| success | " + " | ".join(f"{100 * p[t][m]['success'][0] / p[t][m]['success'][1]:.0f}% "
                                           f"({p[t][m]['success'][0]}/{p[t][m]['success'][1]})"
                                           for t in E.TARGETS for m in METHODS) + " |"]
