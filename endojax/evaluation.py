@@ -413,37 +413,107 @@ def _train_chunks(env, config, run_dir: Path, latest, offset: float, budget_s, e
 
     trainer = make_train(env, config)
     env_info = describe_env(env, env_name)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    state = trainer.init(jax.random.PRNGKey(config.seed))
     if latest is not None:
-        template = trainer.init(jax.random.PRNGKey(config.seed))
-        state, _ = ckpt.restore_checkpoint(latest, template, config=config, env_info=env_info)
+        state, _ = ckpt.restore_checkpoint(latest, state, config=config, env_info=env_info)
         state = trainer.place(state)
-    else:
-        state = trainer.init(jax.random.PRNGKey(config.seed))
+    return _run_chunks(trainer.chunk, state, [Path(run_dir)], [env_info], config, offset, budget_s, t0,
+                       stacked=False)[0]
+
+
+def _run_chunks(chunk, state, folders: list, env_infos: list, config, offset: float, budget_s, t0,
+                stacked: bool) -> list:
+    """Chunks until total env steps or budget; each member's metrics.jsonl and checkpoints in its folder.
+
+    stacked: `state` carries a leading member axis (a vmapped population), else it is one run.
+    Returns one train_with_budget-style dict per folder.
+    """
+    from endojax.agents import checkpoint as ckpt
+    from endojax.agents.seeds import unstack
+
+    member = (lambda tree, i: unstack(tree, i)) if stacked else (lambda tree, i: tree)
+    for f in folders:
+        f.mkdir(parents=True, exist_ok=True)
+
+    def save(state):
+        return [ckpt.save_checkpoint(f, member(state, i), config=config, env_info=info,
+                                     include_replay=config.checkpoint_replay, keep=config.keep_checkpoints,
+                                     wall_clock_s=offset + time.perf_counter() - t0)
+                for i, (f, info) in enumerate(zip(folders, env_infos))]
+
+    def steps(state) -> int:  # (the members step together)
+        return int(np.asarray(state.env_steps).reshape(-1)[0])
+
     total = int(config.total_env_steps)
     every = max(int(config.checkpoint_every_chunks), 0)
     n_chunks = 0
-    with open(run_dir / "metrics.jsonl", "a") as log:
-        while int(state.env_steps) < total:
+    logs = [open(f / "metrics.jsonl", "a") for f in folders]
+    try:
+        while steps(state) < total:
             tc = time.perf_counter()
-            state, m = trainer.chunk(state)
-            log.write(json.dumps(_chunk_log(jax.device_get(m), time.perf_counter() - tc,
-                                            offset + time.perf_counter() - t0)) + "\n")
-            log.flush()
+            state, m = chunk(state)
+            m = jax.device_get(m)
+            dt, wall = time.perf_counter() - tc, offset + time.perf_counter() - t0
+            for i, log in enumerate(logs):
+                log.write(json.dumps(_chunk_log(member(m, i), dt, wall)) + "\n")
+                log.flush()
             n_chunks += 1
             if budget_s is not None and time.perf_counter() - t0 >= budget_s:
                 break
-            if every and n_chunks % every == 0 and int(state.env_steps) < total:
-                ckpt.save_checkpoint(run_dir, state, config=config, env_info=env_info,
-                                     include_replay=config.checkpoint_replay, keep=config.keep_checkpoints,
-                                     wall_clock_s=offset + time.perf_counter() - t0)
-    wall = offset + time.perf_counter() - t0
-    path = ckpt.save_checkpoint(run_dir, state, config=config, env_info=env_info,
-                                include_replay=config.checkpoint_replay, keep=config.keep_checkpoints,
-                                wall_clock_s=wall)
-    steps = int(state.env_steps)
-    return {"finished": steps >= total, "env_steps": steps, "checkpoint": str(path),
-            "wall_clock_s": time.perf_counter() - t0, "summary": None}
+            if every and n_chunks % every == 0 and steps(state) < total:
+                save(state)
+    finally:
+        for log in logs:
+            log.close()
+    paths = save(state)
+    return [{"finished": steps(state) >= total, "env_steps": steps(state), "checkpoint": str(p),
+             "wall_clock_s": time.perf_counter() - t0, "summary": None} for p in paths]
+
+
+def train_targets_with_budget(env, config, run_dir: str | Path, targets, *, budget_s: Optional[float] = None,
+                              env_name: Optional[str] = None) -> dict:
+    """One policy per target, trained together as one vmapped program, into run_dir/<target>/.
+
+    `agents.seeds.make_variant_train` with `env.with_target_ids`: member t draws only target t; every
+    member has the same config and initial key. Each folder is a standard run folder (checkpoints,
+    metrics.jsonl; `load_policy_params` and `train(..., resume=True)` work on it), named by target.
+    Resumes from the newest checkpoint every target has; time-boxed as train_with_budget
+    (trainer_eval=False: no trainer evaluation). Returns {target: train_with_budget's dict}.
+    """
+    from endojax.agents import checkpoint as ckpt
+    from endojax.agents.seeds import common_checkpoints, make_variant_train, stack, unstack
+    from endojax.agents.train import describe_env
+
+    targets = tuple(targets)
+    run_dir = Path(run_dir)
+    folders = [run_dir / t for t in targets]
+    infos = [describe_env(env, f"{env_name or type(env).__name__} [{t}]") for t in targets]
+    total = int(config.total_env_steps)
+    held = [ckpt.latest_checkpoint(f) for f in folders]
+    if any(h is not None for h in held):
+        if not all(h is not None for h in held):
+            missing = [t for t, h in zip(targets, held) if h is None]
+            raise ckpt.CheckpointError(f"{run_dir}: targets {missing} have no checkpoint while the others do; "
+                                       "start a new run directory or train them alone.")
+        held = common_checkpoints(folders)
+        manifests = [ckpt.read_manifest(h) for h in held]
+        if all(int(m["env_steps"]) >= total for m in manifests):
+            return {t: {"finished": True, "env_steps": int(m["env_steps"]), "checkpoint": str(h),
+                        "wall_clock_s": 0.0, "summary": None} for t, m, h in zip(targets, manifests, held)}
+    t0 = time.perf_counter()
+    ids = env.target_ids_of(targets)[:, None]  # (M, 1): member m draws target m only
+    st = make_variant_train(env, config, lambda e, a: e.with_target_ids(a), ids)
+    state = st.init()
+    offset = 0.0
+    if held[0] is not None:
+        restored = []
+        for i, (h, info) in enumerate(zip(held, infos)):
+            one, manifest = ckpt.restore_checkpoint(h, unstack(state, i), config=config, env_info=info)
+            restored.append(one)
+            offset = max(offset, float(manifest.get("wall_clock_s", 0.0)))
+        state = stack(restored)
+    res = _run_chunks(st.chunk, state, folders, infos, config, offset, budget_s, t0, stacked=True)
+    return dict(zip(targets, res))
 
 
 def _chunk_log(m: dict, chunk_s: float, wall_s: float) -> dict:
@@ -645,6 +715,9 @@ def add_common_args(ap) -> None:
     ap.add_argument("--block", type=int, default=None,
                     help="lanes per compiled rollout call (default: preset, full 600; smaller on a CPU)")
     ap.add_argument("--no-cache", action="store_true", help="no persistent compilation cache (.jax_cache)")
+    ap.add_argument("--per-target", action="store_true",
+                    help="one policy per target and algorithm (trained together, one vmapped program; "
+                         "<run-root>/<algo>/<target>/) instead of one policy for the three targets")
 
 
 def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoint: Optional[str] = None):
@@ -652,8 +725,16 @@ def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoi
 
     With `checkpoint` the policy is loaded; otherwise <run-root>/<algorithm> is trained or resumed
     (time-boxed by --budget-s) and loaded once it has reached its total env steps.
+    With --per-target: ({target: LoadedPolicy} or None, provenance), one policy per target from
+    <run-root>/<algorithm>/<target>/ (trained together by `train_targets_with_budget`); a
+    `checkpoint` is then a folder holding one policy (or run) folder per target.
     """
+    per_target = bool(getattr(args, "per_target", False))
     if checkpoint:
+        if per_target:
+            pols = {t: load_policy_params(Path(checkpoint) / t) for t in TARGETS}
+            return pols, {"source": str(checkpoint), "trained_here": False, "per_target": True,
+                          "policy_folder": {t: str(p.folder) for t, p in pols.items()}}
         pol = load_policy_params(checkpoint)
         return pol, {"source": str(checkpoint), "policy_folder": str(pol.folder), "trained_here": False}
     root = Path(args.run_root or f"runs/experiments/{preset.name}")
@@ -662,16 +743,27 @@ def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoi
     config = preset.train_config(algorithm)
     if args.total_env_steps:
         config = config.replace(total_env_steps=int(args.total_env_steps))
-    t = train_with_budget(env, config, run_dir, budget_s=budget,
-                          env_name=f"NavigationEnv(default arch, {'/'.join(TARGETS)}, {preset.name})",
-                          trainer_eval=preset.trainer_eval)
+    if per_target:
+        t0 = time.perf_counter()
+        runs = train_targets_with_budget(env, config, run_dir, TARGETS, budget_s=budget,
+                                         env_name=f"NavigationEnv(default arch, {preset.name})")
+        t = next(iter(runs.values()))
+        t = {**t, "checkpoint": {k: r["checkpoint"] for k, r in runs.items()}, "wall_clock_s": time.perf_counter() - t0}
+    else:
+        t = train_with_budget(env, config, run_dir, budget_s=budget, trainer_eval=preset.trainer_eval,
+                              env_name=f"NavigationEnv(default arch, {'/'.join(TARGETS)}, {preset.name})")
     info = {"source": str(run_dir), "checkpoint": t["checkpoint"], "env_steps": t["env_steps"],
-            "total_env_steps": int(config.total_env_steps),
+            "total_env_steps": int(config.total_env_steps), "per_target": per_target,
             "finished": t["finished"], "train_wall_clock_s_this_call": t["wall_clock_s"], "trained_here": True}
-    print(f"[{algorithm}] {run_dir}: {t['env_steps']} env steps, "
-          f"{'finished' if t['finished'] else 'NOT finished'} ({t['wall_clock_s']:.0f} s this call)", flush=True)
+    print(f"[{algorithm}{' per target' if per_target else ''}] {run_dir}: {t['env_steps']} env steps"
+          f"{' each' if per_target else ''}, {'finished' if t['finished'] else 'NOT finished'} "
+          f"({t['wall_clock_s']:.0f} s this call)", flush=True)
     if not t["finished"]:
         return None, info
+    if per_target:
+        pols = {k: load_policy_params(runs[k]["checkpoint"], export_dir=run_dir / k / "policy") for k in TARGETS}
+        info["policy_folder"] = {k: str(p.folder) for k, p in pols.items()}
+        return pols, info
     pol = load_policy_params(t["checkpoint"], export_dir=run_dir / "policy")
     info["policy_folder"] = str(pol.folder)
     return pol, info

@@ -4,12 +4,14 @@
     python experiments/compare_anatomies.py --train-only --algo sac  --budget-s 400   # full: repeat until finished
     python experiments/compare_anatomies.py --train-only --algo ddpg --budget-s 400
     python experiments/compare_anatomies.py --out results/compare_anatomies/full
+    python experiments/compare_anatomies.py --per-target ...   # one policy per target (same commands)
 
 Training: one SAC+LSTM and one DDPG+LSTM policy, identical settings and budgets
 (`endojax.evaluation.experiment_preset`), each on the default arch with the target drawn per
 episode from brachiocephalic (BCT), left common carotid (LCCA) and left subclavian (LSA); the
-target's image position is in the observation. (The paper does not say whether it trained one
-policy per target; one policy for the three keeps the GPU budget. A per-target grid is left open.)
+target's image position is in the observation. With --per-target instead one policy per target and
+algorithm, the three trained together as one vmapped program (`evaluation.train_targets_with_budget`;
+<run-root>/<algo>/<target>/), each evaluated on its own target. (The paper does not say which it did.)
 "Ours" is the SAC policy refined by the NMPC at lambda = 0.1, the decoupled design: the policy
 is not retrained with the refinement.
 
@@ -83,34 +85,43 @@ def main(argv=None):
 
     evaluators = []
 
+    per_target = bool(args.per_target)
+
+    def params(algo: str, t: str):
+        return pols[algo][t].params if per_target else pols[algo].params
+
     def evaluate(env_, keys_by_target):
         """{method: {target: per-episode dict}} on env_."""
-        allkeys = np.concatenate([keys_by_target[t] for t in E.TARGETS])
-        ev_sac = E.make_evaluator(env_, pols["sac"].spec, ncfg, block=preset.block, record=True)
-        ev_ddpg = E.make_evaluator(env_, pols["ddpg"].spec, None, block=preset.block)
+        spec = {a: (next(iter(pols[a].values())) if per_target else pols[a]).spec for a in pols}
+        ev_sac = E.make_evaluator(env_, spec["sac"], ncfg, block=preset.block, record=True)
+        ev_ddpg = E.make_evaluator(env_, spec["ddpg"], None, block=preset.block)
         evaluators.extend([ev_sac, ev_ddpg])
-        # One program for the four SAC rows: deterministic and sampled, each unrefined and refined
-        # (the sampled rows share their policy keys, so refined and unrefined see the same noise).
-        lanes = E.concat_lanes(*(E.make_lanes(allkeys, stochastic=sto, refine_on=on, lambda_mpc=lam if on else 0.0)
-                                 for sto in (False, True) for on in (False, True)))
-        r_sac = ev_sac.run(pols["sac"].params, lanes)
-        r_ddpg = ev_ddpg.run(pols["ddpg"].params, E.make_lanes(allkeys))
-        m = len(allkeys)
-        split = {"SAC": (r_sac, 0), "Ours": (r_sac, m), "SAC sampled": (r_sac, 2 * m), "Ours sampled": (r_sac, 3 * m),
-                 "DDPG": (r_ddpg, 0)}
-        per = {}
-        for name, (r, off) in split.items():
-            per[name] = {}
-            for j, t in enumerate(E.TARGETS):
-                sl = slice(off + j * n_ep, off + (j + 1) * n_ep)
-                per[name][t] = {k: np.asarray(v)[sl] for k, v in r.items()}
+        # Per policy, one program for the four SAC rows: deterministic and sampled, each unrefined and
+        # refined (the sampled rows share their policy keys, so refined and unrefined see the same noise).
+        # One policy for the three targets runs them in one call; per-target policies one call each.
+        groups = [tuple(E.TARGETS)] if not per_target else [(t,) for t in E.TARGETS]
+        per = {name: {} for name in METHODS + SAMPLED}
+        for group in groups:
+            allkeys = np.concatenate([keys_by_target[t] for t in group])
+            lanes = E.concat_lanes(*(E.make_lanes(allkeys, stochastic=sto, refine_on=on, lambda_mpc=lam if on else 0.0)
+                                     for sto in (False, True) for on in (False, True)))
+            r_sac = ev_sac.run(params("sac", group[0]), lanes)
+            r_ddpg = ev_ddpg.run(params("ddpg", group[0]), E.make_lanes(allkeys))
+            m = len(allkeys)
+            split = {"SAC": (r_sac, 0), "Ours": (r_sac, m), "SAC sampled": (r_sac, 2 * m),
+                     "Ours sampled": (r_sac, 3 * m), "DDPG": (r_ddpg, 0)}
+            for name, (r, off) in split.items():
+                for j, t in enumerate(group):
+                    sl = slice(off + j * n_ep, off + (j + 1) * n_ep)
+                    per[name][t] = {k: np.asarray(v)[sl] for k, v in r.items()}
         return per
 
     per = evaluate(env, keys)
     table = {t: {name: E.summarize(per[name][t]) for name in METHODS} for t in E.TARGETS}
     result = {
         "experiment": EXPERIMENT, "mode": preset.name, "episodes_per_target": n_ep, "seed": args.seed,
-        "lambda_mpc": lam, "deterministic_policies": True, "targets": E.TARGETS, "table": table,
+        "lambda_mpc": lam, "deterministic_policies": True, "targets": E.TARGETS, "policy_per_target": per_target,
+        "table": table,
         "aggregate": _aggregate(per), "generalisation": None,
         "table_sampled": {t: {name: E.summarize(per[name][t]) for name in SAMPLED} for t in E.TARGETS},
         "aggregate_sampled": _aggregate_sampled(per),
@@ -244,7 +255,8 @@ def _markdown(r: dict) -> str:
              f"Default arch, {n} episodes per target and method from identical reset keys (seed {r['seed']}), "
              f"deterministic policies; ours = SAC + NMPC at lambda = {r['lambda_mpc']}. Hardware: {hw['device']} "
              f"({hw['cpu']}, {hw['cpu_count']} cores), jax {hw['jax']}; wall clock {r['wall_clock_s']:.0f} s. "
-             f"Policies: SAC `{r['policies']['sac']['source']}`, DDPG `{r['policies']['ddpg']['source']}`.", ""]
+             f"Policies ({'one per target' if r.get('policy_per_target') else 'one for the three targets'}): "
+             f"SAC `{r['policies']['sac']['source']}`, DDPG `{r['policies']['ddpg']['source']}`.", ""]
     if r["status"] != "complete":
         lines += [f"**Status: {r['status']}.**", ""]
     lines += table_lines(r["table"]) + ["", "Aggregated:", ""] + agg_lines(r["aggregate"])

@@ -58,6 +58,8 @@ def main(argv=None):
         print("training not finished: run the same command again to resume" if pol is None else "trained")
         E.write_training_status(args, prov)
         return None if pol is None else prov
+    if args.per_target:
+        pol = pol[args.target]  # (the policy trained on this target alone)
     if not pol.spec.gaussian:
         raise SystemExit("trajectory_consistency needs a stochastic (SAC) policy")
     out = E.results_dir(args.out, EXPERIMENT)

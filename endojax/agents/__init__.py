@@ -15,7 +15,7 @@ from endojax.agents.checkpoint import (
 )
 from endojax.agents.networks import ActorCriticNetworks, NetworkConfig
 from endojax.agents.policy import Policy, PolicyLoadError, export_policy, load_policy
-from endojax.agents.seeds import SeedsResult, SeedTrainer, make_seed_train, train_seeds
+from endojax.agents.seeds import SeedsResult, SeedTrainer, make_seed_train, make_variant_train, train_seeds
 from endojax.agents.train import (
     TRAIN_PRESETS,
     TrainConfig,
@@ -44,6 +44,7 @@ __all__ = [
     "latest_checkpoint",
     "load_policy",
     "make_seed_train",
+    "make_variant_train",
     "make_train",
     "restore_checkpoint",
     "save_checkpoint",

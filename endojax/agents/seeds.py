@@ -19,6 +19,9 @@ on it unchanged; `run_dir/summary.json` aggregates the final evaluations over th
 and the per-seed values) and `run_dir/curves.png` draws every seed's evaluation curve and their mean.
 All seeds evaluate on the same `config.eval_seed` episodes.
 
+`make_variant_train(env, config, variant, variant_args)` vmaps the same way over members that differ
+in their env instead of their seed (e.g. one policy per target: `NavigationEnv.with_target_ids`).
+
 One device only: the data-parallel mesh (`TrainConfig.devices` > 1) and the seed axis are not
 combined yet.
 """
@@ -128,6 +131,45 @@ def make_seed_train(env: Env, config: TrainConfig, seeds: Sequence[int],
     )
 
 
+def make_variant_train(env: Env, config: TrainConfig, variant: Callable[[Env, jax.Array], Env],
+                       variant_args: jax.Array) -> SeedTrainer:
+    """`make_train` for M members that differ in their env, vmapped over the member axis as seeds are.
+
+    variant(env, arg) -> the member's env, given that member's row of `variant_args` (M, ...). It is
+    called while the program is traced, so it may change only arrays the env's functions read, never
+    shapes or structure: e.g. `lambda e, ids: e.with_target_ids(ids)` with `variant_args` (M, 1) trains
+    one policy per target of a NavigationEnv in one program (the issue's method x target grid).
+    Every member starts from `config.seed`'s key: identical settings, only the env differs.
+    Returns a SeedTrainer whose `seeds` are M copies of config.seed (`train_seeds` does not take it: its
+    folders are named by seed; `endojax.evaluation.train_variants_with_budget` names them by variant).
+    """
+    args = jnp.asarray(variant_args)
+    if args.ndim < 1 or args.shape[0] == 0:
+        raise ValueError(f"make_variant_train: variant_args has shape {args.shape}; give one row per member.")
+    trainer = make_train(env, config)
+    if trainer.mesh is not None:
+        raise ValueError("make_variant_train: one device only (TrainConfig.devices=1), as make_seed_train.")
+    M = int(args.shape[0])
+    keys = jnp.stack([jax.random.PRNGKey(config.seed)] * M)
+    eval_seed = config.eval_seed
+
+    def member(a) -> Trainer:
+        return make_train(variant(env, a), config)  # (Python only: the closures over the traced arg)
+
+    def evaluate(state, random_policy):
+        return jax.vmap(lambda p, n, a: member(a).evaluate(p, n, eval_seed, random_policy))(
+            state.agent.params, state.obs_norm, args)
+
+    jit_evaluate = jax.jit(evaluate)
+    return SeedTrainer(
+        trainer=trainer,
+        seeds=(int(config.seed),) * M,
+        init=jax.jit(lambda: jax.vmap(lambda k, a: member(a).init(k))(keys, args)),
+        chunk=jax.jit(lambda state: jax.vmap(lambda s, a: member(a).chunk(s))(state, args), donate_argnums=0),
+        evaluate=lambda state, random_policy=False: jit_evaluate(state, jnp.asarray(random_policy)),
+    )
+
+
 @dataclasses.dataclass
 class SeedsResult:
     """state: the stacked TrainState (S, ...); summaries: each seed's `train` summary;
@@ -140,17 +182,16 @@ class SeedsResult:
     summary: dict
 
 
-def _common_checkpoints(run_dir: Path, seeds: tuple[int, ...]) -> list[Path]:
-    """Per seed, its checkpoint at the newest env-step count every seed has one of (a save interrupted between
-    seeds leaves some seeds one checkpoint ahead)."""
-    by_steps = [{int(ckpt.read_manifest(p)["env_steps"]): p for p in ckpt.list_checkpoints(seed_folder(run_dir, s))}
-                for s in seeds]
+def common_checkpoints(folders: Sequence[Path]) -> list[Path]:
+    """Per member folder, its checkpoint at the newest env-step count every member has one of (a save
+    interrupted between members leaves some members one checkpoint ahead)."""
+    by_steps = [{int(ckpt.read_manifest(p)["env_steps"]): p for p in ckpt.list_checkpoints(f)} for f in folders]
     common = set.intersection(*(set(d) for d in by_steps))
     if not common:
-        have = {s: sorted(d) for s, d in zip(seeds, by_steps)}
+        have = {str(f): sorted(d) for f, d in zip(folders, by_steps)}
         raise ckpt.CheckpointError(
-            f"train_seeds(resume=True): no env-step count has a checkpoint for every seed in {run_dir} "
-            f"(per seed: {have}). Resume the seeds one by one with train(), or start a new run directory.")
+            f"resume: no env-step count has a checkpoint in every member folder (per folder: {have}). "
+            "Resume the members one by one with train(), or start a new run directory.")
     return [d[max(common)] for d in by_steps]
 
 
@@ -224,7 +265,7 @@ def train_seeds(
     if resume:
         if run_dir is None:
             raise ValueError("train_seeds(resume=True) needs run_dir.")
-        paths = _common_checkpoints(run_dir, seeds)
+        paths = common_checkpoints([seed_folder(run_dir, s) for s in seeds])
         restored = []
         for i, (path, c) in enumerate(zip(paths, configs)):
             one, manifest = ckpt.restore_checkpoint(path, unstack(state, i), config=c, env_info=env_info)

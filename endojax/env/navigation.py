@@ -26,8 +26,9 @@ in the image plane, and `path_xy` (P, 2) mm, the projected centreline path to th
 
 from __future__ import annotations
 
+import copy
 import dataclasses
-from typing import Any
+from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -185,11 +186,10 @@ class NavigationEnv(Env):
         self.banked = vessel_tree.insertion_point_mm.ndim == 2
         self.tree = vessel_tree
         self.n_anatomies = int(vessel_tree.insertion_point_mm.shape[0]) if self.banked else 1
-        names = vessel_tree.target_names
-        missing = [t for t in config.targets if t not in names]
-        if missing or not config.targets:
-            raise ValueError(f"NavigationConfig.targets={config.targets}: unknown {missing}; the anatomy has {names}")
-        self.target_ids = jnp.asarray([names.index(t) for t in config.targets], jnp.int32)
+        try:
+            self.target_ids = self.target_ids_of(config.targets)
+        except ValueError as err:
+            raise ValueError(f"NavigationConfig.{err}") from None
         self.wire = wire if config.timestep_s is None else dataclasses.replace(wire, timestep_s=config.timestep_s)
         self.substeps = config.substeps_for(self.wire.timestep_s)
         first = vessel.index_tree(vessel_tree, 0) if self.banked else vessel_tree
@@ -204,6 +204,26 @@ class NavigationEnv(Env):
         # The introducer radius is the anatomy's (its first node is on the introducer branch).
         self.introducer_radius_mm = float(first.node_radius_mm[0])
         self.n_branches = int(np.max(np.asarray(vessel_tree.seg_branch))) + 1  # static, for the filleted SDF
+
+    def with_target_ids(self, target_ids: jax.Array) -> "NavigationEnv":
+        """A copy that draws each episode's target from `target_ids` ((T,) int32 indices into the
+        anatomy's `target_names`) instead of `config.targets`.
+
+        The ids may be traced: `agents.seeds.make_variant_train` gives each member of a vmapped
+        training population its own target this way (one compiled program for the target grid).
+        `config.targets` is left as it was (it still names the targets evaluation keys are drawn for).
+        """
+        env = copy.copy(self)
+        env.target_ids = jnp.asarray(target_ids, jnp.int32)
+        return env
+
+    def target_ids_of(self, targets: Sequence[str]) -> jax.Array:
+        """(T,) int32 indices of the named targets in the anatomy's `target_names`."""
+        names = self.tree.target_names
+        missing = [t for t in targets if t not in names]
+        if missing or not targets:
+            raise ValueError(f"targets {tuple(targets)}: unknown {missing}; the anatomy has {names}")
+        return jnp.asarray([names.index(t) for t in targets], jnp.int32)
 
     # --------------------------------------------------------------- Brax interface
     @property
