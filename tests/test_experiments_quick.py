@@ -13,6 +13,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from endojax import evaluation as E
@@ -84,11 +85,17 @@ def test_trajectory_consistency_quick(run_root, tmp_path, experiment_script):
     assert set(r["reduction"]) >= {"sigma_x", "sigma_w_xy"}
 
 
-def test_compare_anatomies_quick(run_root, tmp_path, experiment_script):
-    out = tmp_path / "compare"
+@pytest.fixture(scope="module")
+def compare_out(run_root, tmp_path_factory, experiment_script):
+    """The one-policy comparison's results folder (two tests read it)."""
+    out = tmp_path_factory.mktemp("compare")
     experiment_script("compare_anatomies").main(["--quick", "--run-root", str(run_root), "--out", str(out),
-                                     "--skip-generalisation"])
-    r = _read(out, ["comparison.png"])
+                                                 "--skip-generalisation"])
+    return out
+
+
+def test_compare_anatomies_quick(compare_out):
+    r = _read(compare_out, ["comparison.png"])
     preset = E.experiment_preset(True)
     assert set(r["table"]) == set(E.TARGETS)
     for t in E.TARGETS:
@@ -108,4 +115,30 @@ def test_compare_anatomies_quick(run_root, tmp_path, experiment_script):
     assert any(pe["SAC sampled"][t]["return"] != pe["SAC"][t]["return"] for t in E.TARGETS)
     assert r["aggregate_sampled"]["success"]["Ours sampled"]["n"] == 3 * preset.episodes
     assert r["generalisation"] is None and r["status"] == "complete"
-    assert "Welch" in (out / "results.md").read_text()
+    assert "Welch" in (compare_out / "results.md").read_text()
+
+
+def test_compare_anatomies_per_target_policies_evaluate_each_on_its_own_target(run_root, compare_out, tmp_path,
+                                                                              experiment_script):
+    """--per-target evaluates target t with the policy in <checkpoint>/<t>: given the shared policy in
+    every target's folder it must reproduce the one-policy run's episodes (same keys, same program)."""
+    joint = compare_out
+    folders = {}
+    for algo in ("sac", "ddpg"):
+        folders[algo] = tmp_path / f"{algo}_per_target"
+        for t in E.TARGETS:
+            (folders[algo] / t).parent.mkdir(exist_ok=True)
+            (folders[algo] / t).symlink_to(run_root / algo / "policy")
+    out = tmp_path / "per_target"
+    experiment_script("compare_anatomies").main(["--quick", "--per-target", "--checkpoint", str(folders["sac"]),
+                                                 "--checkpoint-ddpg", str(folders["ddpg"]), "--out", str(out),
+                                                 "--skip-generalisation"])
+    a, b = (json.loads((d / "results.json").read_text()) for d in (joint, out))
+    assert b["policy_per_target"] and not a["policy_per_target"]
+    assert set(b["policies"]["sac"]["policy_folder"]) == set(E.TARGETS)
+    for name in ("SAC", "DDPG", "Ours", "SAC sampled", "Ours sampled"):
+        for t in E.TARGETS:
+            ea, eb = a["per_episode"][name][t], b["per_episode"][name][t]
+            assert ea["success"] == eb["success"] and ea["steps"] == eb["steps"], (name, t)
+            np.testing.assert_allclose(eb["return"], ea["return"], rtol=1e-5, atol=1e-6)
+    assert "one per target" in (out / "results.md").read_text()

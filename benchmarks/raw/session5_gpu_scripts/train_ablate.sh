@@ -10,12 +10,14 @@ ALGOS=sac bash gpu_src/train2.sh
 export PYTHONPATH=/tmp/site:$PWD/gpu_src:$PWD/gpu_src/experiments PYTHONUNBUFFERED=1
 export XLA_FLAGS=--xla_gpu_autotune_level=0
 O=$OUT; R=/tmp/train_ablate_out; mkdir -p $R
-P=$ROOT/runs/experiments/full/sac/policy
+P=$ROOT/runs/experiments/full/sac/policy; PT=
+# PERT=1 (per-target policies, train2.sh): the ablation runs the policy trained on ATGT alone
+[ "${PERT:-0}" = 1 ] && { P=$ROOT/runs/experiments/full/sac; PT=--per-target; }
 cd gpu_src && ln -sfn $ROOT/.jax_cache .jax_cache
-/usr/bin/time -v timeout ${ATMO:-280} python3 experiments/ablation_lambda.py --checkpoint $P --target ${ATGT:-lsa} \
+/usr/bin/time -v timeout ${ATMO:-280} python3 experiments/ablation_lambda.py --checkpoint $P $PT --target ${ATGT:-lsa} \
   --out $R/ablation_lambda > $R/ablation.log 2>&1
 # The sampled rows run the same compiled program (from the cache) if time is left.
-timeout ${STMO:-60} python3 experiments/ablation_lambda.py --checkpoint $P --target ${ATGT:-lsa} --sampled \
+timeout ${STMO:-60} python3 experiments/ablation_lambda.py --checkpoint $P $PT --target ${ATGT:-lsa} --sampled \
   --out $R/ablation_lambda_sampled >> $R/ablation.log 2>&1
 grep -v "^\s*$" $R/ablation.log | tail -25 | cut -c1-300
 tar -czf $O/ablation.tgz -C $R .
