@@ -92,7 +92,7 @@ def test_population_resumes_exactly_and_leaves_standard_run_folders(toy, tmp_pat
     assert np.all(np.asarray(again.state.env_steps) == steps)
     for p in ckpt.list_checkpoints(seed_folder(tmp_path / "split", 3)):
         shutil.rmtree(p)
-    with pytest.raises(ckpt.CheckpointError, match="every seed"):
+    with pytest.raises(ckpt.CheckpointError, match="every member folder"):
         train_seeds(env, config, SEEDS, tmp_path / "split", resume=True, total_env_steps=steps,
                     progress=False, seed_trainer=st)
 
