@@ -24,7 +24,9 @@ nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/r/gpu.txt
 for a in ${ALGOS:-sac ddpg}; do
   # per-algorithm time box: BUDGET_sac / BUDGET_ddpg (TMO_sac / TMO_ddpg), else BUDGET (TMO)
   B=$(eval echo \${BUDGET_$a:-${BUDGET:-450}}); T=$(eval echo \${TMO_$a:-${TMO:-540}})
-  [ "$T" -lt $((B + 30)) ] && { echo "TMO_$a $T < BUDGET + 30 s (the budget-end checkpoint): using $((B + 30))"; T=$((B + 30)); }
+  # the budget-end checkpoint with the replay takes ~18 s per policy (3 policies with PERT=1)
+  C=$([ -n "$PT" ] && echo 90 || echo 30)
+  [ "$T" -lt $((B + C)) ] && { echo "TMO_$a $T < BUDGET + $C s (the budget-end checkpoint): using $((B + C))"; T=$((B + C)); }
   ( /usr/bin/time -v timeout $T python3 experiments/compare_anatomies.py --train-only --algo $a $PT --budget-s $B --total-env-steps ${STEPS:-2000000} \
       --run-root $ROOT/runs/experiments/full --out $OUT/r/train_$a > $OUT/r/train_$a.log 2>&1 ) &
   [ $PAR = 1 ] && sleep 2 || wait
