@@ -720,6 +720,16 @@ def add_common_args(ap) -> None:
                          "<run-root>/<algo>/<target>/) instead of one policy for the three targets")
 
 
+def _per_target_source(folder: Path) -> Path:
+    """A target's policy source: the folder itself, or its `policy/` export when the folder has no
+    checkpoints (a run folder shipped without them, as the device scripts send back)."""
+    from endojax.agents import checkpoint as ckpt
+
+    if (folder / "policy.json").exists() or ckpt.latest_checkpoint(folder) is not None:
+        return folder
+    return folder / "policy" if (folder / "policy" / "policy.json").exists() else folder
+
+
 def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoint: Optional[str] = None):
     """(LoadedPolicy or None if its training is unfinished, provenance dict).
 
@@ -732,7 +742,7 @@ def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoi
     per_target = bool(getattr(args, "per_target", False))
     if checkpoint:
         if per_target:
-            pols = {t: load_policy_params(Path(checkpoint) / t) for t in TARGETS}
+            pols = {t: load_policy_params(_per_target_source(Path(checkpoint) / t)) for t in TARGETS}
             return pols, {"source": str(checkpoint), "trained_here": False, "per_target": True,
                           "policy_folder": {t: str(p.folder) for t, p in pols.items()}}
         pol = load_policy_params(checkpoint)

@@ -53,6 +53,7 @@ def main(argv=None):
         return None if pol is None else prov
     if args.per_target:
         pol = pol[args.target]  # (the policy trained on this target alone)
+        prov = {**prov, "policy_folder": str(pol.folder), "per_target_policy_of": args.target}
     out = E.results_dir(args.out, EXPERIMENT)
     n_ep = args.episodes or preset.episodes
     lambdas = list(preset.lambdas)

@@ -60,6 +60,7 @@ def main(argv=None):
         return None if pol is None else prov
     if args.per_target:
         pol = pol[args.target]  # (the policy trained on this target alone)
+        prov = {**prov, "policy_folder": str(pol.folder), "per_target_policy_of": args.target}
     if not pol.spec.gaussian:
         raise SystemExit("trajectory_consistency needs a stochastic (SAC) policy")
     out = E.results_dir(args.out, EXPERIMENT)

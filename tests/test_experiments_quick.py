@@ -126,9 +126,9 @@ def test_compare_anatomies_per_target_policies_evaluate_each_on_its_own_target(r
     folders = {}
     for algo in ("sac", "ddpg"):
         folders[algo] = tmp_path / f"{algo}_per_target"
-        for t in E.TARGETS:
-            (folders[algo] / t).parent.mkdir(exist_ok=True)
-            (folders[algo] / t).symlink_to(run_root / algo / "policy")
+        for t in E.TARGETS:  # (as the device scripts ship them: a run folder with its policy/ export only)
+            (folders[algo] / t).mkdir(parents=True)
+            (folders[algo] / t / "policy").symlink_to(run_root / algo / "policy")
     out = tmp_path / "per_target"
     experiment_script("compare_anatomies").main(["--quick", "--per-target", "--checkpoint", str(folders["sac"]),
                                                  "--checkpoint-ddpg", str(folders["ddpg"]), "--out", str(out),
