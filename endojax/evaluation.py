@@ -476,12 +476,12 @@ def train_targets_with_budget(env, config, run_dir: str | Path, targets, *, budg
 
     `agents.seeds.make_variant_train` with `env.with_target_ids`: member t draws only target t; every
     member has the same config and initial key. Each folder is a standard run folder (checkpoints,
-    metrics.jsonl; `load_policy_params` and `train(..., resume=True)` work on it), named by target.
+    metrics.jsonl; `load_policy_params` and `export_policy` work on it), named by target.
     Resumes from the newest checkpoint every target has; time-boxed as train_with_budget
     (trainer_eval=False: no trainer evaluation). Returns {target: train_with_budget's dict}.
     """
     from endojax.agents import checkpoint as ckpt
-    from endojax.agents.seeds import common_checkpoints, make_variant_train, stack, unstack
+    from endojax.agents.seeds import common_checkpoints, make_variant_train, restore_members
     from endojax.agents.train import describe_env
 
     targets = tuple(targets)
@@ -506,12 +506,7 @@ def train_targets_with_budget(env, config, run_dir: str | Path, targets, *, budg
     state = st.init()
     offset = 0.0
     if held[0] is not None:
-        restored = []
-        for i, (h, info) in enumerate(zip(held, infos)):
-            one, manifest = ckpt.restore_checkpoint(h, unstack(state, i), config=config, env_info=info)
-            restored.append(one)
-            offset = max(offset, float(manifest.get("wall_clock_s", 0.0)))
-        state = stack(restored)
+        state, offset = restore_members(state, held, [config] * len(held), infos)
     res = _run_chunks(st.chunk, state, folders, infos, config, offset, budget_s, t0, stacked=True)
     return dict(zip(targets, res))
 

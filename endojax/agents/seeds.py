@@ -141,7 +141,7 @@ def make_variant_train(env: Env, config: TrainConfig, variant: Callable[[Env, ja
     one policy per target of a NavigationEnv in one program (the issue's method x target grid).
     Every member starts from `config.seed`'s key: identical settings, only the env differs.
     Returns a SeedTrainer whose `seeds` are M copies of config.seed (`train_seeds` does not take it: its
-    folders are named by seed; `endojax.evaluation.train_variants_with_budget` names them by variant).
+    folders are named by seed; `endojax.evaluation.train_targets_with_budget` names them by target).
     """
     args = jnp.asarray(variant_args)
     if args.ndim < 1 or args.shape[0] == 0:
@@ -193,6 +193,16 @@ def common_checkpoints(folders: Sequence[Path]) -> list[Path]:
             f"resume: no env-step count has a checkpoint in every member folder (per folder: {have}). "
             "Resume the members one by one with train(), or start a new run directory.")
     return [d[max(common)] for d in by_steps]
+
+
+def restore_members(state, paths: Sequence[Path], configs: Sequence, env_infos: Sequence[dict]):
+    """(stacked state with member i restored from paths[i], the largest saved wall clock [s])."""
+    restored, wall = [], 0.0
+    for i, (path, c, info) in enumerate(zip(paths, configs, env_infos)):
+        one, manifest = ckpt.restore_checkpoint(path, unstack(state, i), config=c, env_info=info)
+        restored.append(one)
+        wall = max(wall, float(manifest.get("wall_clock_s", 0.0)))
+    return stack(restored), wall
 
 
 def _write_curves(run_dir: Path, seeds, summary: dict) -> None:
@@ -266,12 +276,7 @@ def train_seeds(
         if run_dir is None:
             raise ValueError("train_seeds(resume=True) needs run_dir.")
         paths = common_checkpoints([seed_folder(run_dir, s) for s in seeds])
-        restored = []
-        for i, (path, c) in enumerate(zip(paths, configs)):
-            one, manifest = ckpt.restore_checkpoint(path, unstack(state, i), config=c, env_info=env_info)
-            restored.append(one)
-            wall_offset = max(wall_offset, float(manifest.get("wall_clock_s", 0.0)))
-        state = stack(restored)
+        state, wall_offset = restore_members(state, paths, configs, [env_info] * len(seeds))
     logs = [RunLog(None if run_dir is None else seed_folder(run_dir, s), c, env_info,
                    st.trainer.network_config, log_fn) for s, c in zip(seeds, configs)]
 
