@@ -75,7 +75,8 @@ class LoadedPolicy(NamedTuple):
 def load_policy_params(source: str | Path, export_dir: Optional[str | Path] = None) -> LoadedPolicy:
     """Parameters of a policy folder (export_policy), a checkpoint folder or a run folder.
 
-    A checkpoint or run folder is first exported (to `export_dir`, default a temporary folder)
+    A run folder without checkpoints is read from its `policy/` export. A checkpoint or run folder is
+    otherwise first exported (to `export_dir`, default a temporary folder)
     with `endojax.agents.policy.export_policy`; the folder is then validated by `load_policy`
     (checksums, versions, shapes) and its params.msgpack read.
     """
@@ -83,7 +84,11 @@ def load_policy_params(source: str | Path, export_dir: Optional[str | Path] = No
 
     from endojax.agents.policy import export_policy, load_policy
 
+    from endojax.agents.checkpoint import latest_checkpoint
+
     src = Path(source)
+    if not (src / "policy.json").exists() and latest_checkpoint(src) is None and (src / "policy" / "policy.json").exists():
+        src = src / "policy"  # a run folder shipped without its checkpoints (as the device scripts send it back)
     if not (src / "policy.json").exists():
         out = Path(export_dir) if export_dir is not None else Path(tempfile.mkdtemp(prefix="endojax-policy-"))
         src = export_policy(src, out)
@@ -431,7 +436,7 @@ def _run_chunks(chunk, state, folders: list, env_infos: list, config, offset: fl
     from endojax.agents import checkpoint as ckpt
     from endojax.agents.seeds import unstack
 
-    member = (lambda tree, i: unstack(tree, i)) if stacked else (lambda tree, i: tree)
+    member = unstack if stacked else (lambda tree, i: tree)
     for f in folders:
         f.mkdir(parents=True, exist_ok=True)
 
@@ -715,16 +720,6 @@ def add_common_args(ap) -> None:
                          "<run-root>/<algo>/<target>/) instead of one policy for the three targets")
 
 
-def _per_target_source(folder: Path) -> Path:
-    """A target's policy source: the folder itself, or its `policy/` export when the folder has no
-    checkpoints (a run folder shipped without them, as the device scripts send back)."""
-    from endojax.agents import checkpoint as ckpt
-
-    if (folder / "policy.json").exists() or ckpt.latest_checkpoint(folder) is not None:
-        return folder
-    return folder / "policy" if (folder / "policy" / "policy.json").exists() else folder
-
-
 def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoint: Optional[str] = None):
     """(LoadedPolicy or None if its training is unfinished, provenance dict).
 
@@ -737,7 +732,11 @@ def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoi
     per_target = bool(getattr(args, "per_target", False))
     if checkpoint:
         if per_target:
-            pols = {t: load_policy_params(_per_target_source(Path(checkpoint) / t)) for t in TARGETS}
+            pols = {t: load_policy_params(Path(checkpoint) / t) for t in TARGETS}
+            specs = {t: p.spec for t, p in pols.items()}
+            if len(set(specs.values())) > 1:  # (one compiled rollout program serves all targets)
+                raise ValueError(f"--per-target --checkpoint {checkpoint}: the targets' policies differ in network "
+                                 f"or normalisation: {specs}")
             return pols, {"source": str(checkpoint), "trained_here": False, "per_target": True,
                           "policy_folder": {t: str(p.folder) for t, p in pols.items()}}
         pol = load_policy_params(checkpoint)
@@ -749,11 +748,10 @@ def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoi
     if args.total_env_steps:
         config = config.replace(total_env_steps=int(args.total_env_steps))
     if per_target:
-        t0 = time.perf_counter()
         runs = train_targets_with_budget(env, config, run_dir, TARGETS, budget_s=budget,
                                          env_name=f"NavigationEnv(default arch, {preset.name})")
-        t = next(iter(runs.values()))
-        t = {**t, "checkpoint": {k: r["checkpoint"] for k, r in runs.items()}, "wall_clock_s": time.perf_counter() - t0}
+        # (the targets step together: one env-step count, finished flag and wall clock)
+        t = {**runs[TARGETS[0]], "checkpoint": {k: r["checkpoint"] for k, r in runs.items()}}
     else:
         t = train_with_budget(env, config, run_dir, budget_s=budget, trainer_eval=preset.trainer_eval,
                               env_name=f"NavigationEnv(default arch, {'/'.join(TARGETS)}, {preset.name})")

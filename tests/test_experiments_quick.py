@@ -142,3 +142,16 @@ def test_compare_anatomies_per_target_policies_evaluate_each_on_its_own_target(r
             assert ea["success"] == eb["success"] and ea["steps"] == eb["steps"], (name, t)
             np.testing.assert_allclose(eb["return"], ea["return"], rtol=1e-5, atol=1e-6)
     assert "one per target" in (out / "results.md").read_text()
+
+
+def test_per_target_checkpoints_of_different_networks_are_refused(run_root, tmp_path):
+    """One compiled rollout serves every target, so their policies must share network and normalisation."""
+    import argparse
+
+    folder = tmp_path / "mixed"
+    for t, algo in zip(E.TARGETS, ("sac", "ddpg", "sac")):
+        (folder / t).mkdir(parents=True)
+        (folder / t / "policy").symlink_to(run_root / algo / "policy")
+    args = argparse.Namespace(per_target=True)
+    with pytest.raises(ValueError, match="differ in network"):
+        E.provide_policy("sac", args, E.experiment_preset(True), None, str(folder))

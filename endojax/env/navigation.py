@@ -186,10 +186,7 @@ class NavigationEnv(Env):
         self.banked = vessel_tree.insertion_point_mm.ndim == 2
         self.tree = vessel_tree
         self.n_anatomies = int(vessel_tree.insertion_point_mm.shape[0]) if self.banked else 1
-        try:
-            self.target_ids = self.target_ids_of(config.targets)
-        except ValueError as err:
-            raise ValueError(f"NavigationConfig.{err}") from None
+        self.target_ids = self.target_ids_of(config.targets)
         self.wire = wire if config.timestep_s is None else dataclasses.replace(wire, timestep_s=config.timestep_s)
         self.substeps = config.substeps_for(self.wire.timestep_s)
         first = vessel.index_tree(vessel_tree, 0) if self.banked else vessel_tree
@@ -222,7 +219,7 @@ class NavigationEnv(Env):
         names = self.tree.target_names
         missing = [t for t in targets if t not in names]
         if missing or not targets:
-            raise ValueError(f"targets {tuple(targets)}: unknown {missing}; the anatomy has {names}")
+            raise ValueError(f"targets={tuple(targets)}: unknown {missing}; the anatomy has {names}")
         return jnp.asarray([names.index(t) for t in targets], jnp.int32)
 
     # --------------------------------------------------------------- Brax interface
