@@ -81,6 +81,18 @@ def test_truncation_at_step_limit(tube_env):
     assert float(state.info["truncation"]) == 1.0 and float(state.metrics["success"]) == 0.0
 
 
+def test_retraction_stops_at_the_initial_insertion(tube_env):
+    """A short push then full retraction: the frame's travel is cut at initial_insertion_mm (a guard that only
+    zeroed v once the wire was at the limit let this frame retract ~3 mm past it)."""
+    env, reset, step = tube_env
+    state = step(reset(jax.random.PRNGKey(4)), jnp.array([0.3, 0.0]))
+    pushed = float(state.metrics["inserted_mm"])
+    assert pushed > env.config.initial_insertion_mm + 0.5
+    for _ in range(2):
+        state = step(state, jnp.array([-1.0, 0.0]))
+        assert float(state.metrics["inserted_mm"]) == pytest.approx(env.config.initial_insertion_mm, abs=0.05)
+
+
 def test_injected_nan_ends_only_that_episode(arch_env):
     env, reset, step = arch_env
     state = reset(jax.random.split(jax.random.PRNGKey(2), ARCH_BATCH))

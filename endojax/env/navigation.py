@@ -189,6 +189,7 @@ class NavigationEnv(Env):
         self.target_ids = self.target_ids_of(config.targets)
         self.wire = wire if config.timestep_s is None else dataclasses.replace(wire, timestep_s=config.timestep_s)
         self.substeps = config.substeps_for(self.wire.timestep_s)
+        self.frame_s = self.substeps * self.wire.timestep_s  # one control step as simulated [s]
         first = vessel.index_tree(vessel_tree, 0) if self.banked else vessel_tree
         max_path = float(jnp.max(vessel_tree.target_path_len_mm))
         if self.wire.length_mm < max_path + config.initial_insertion_mm:
@@ -332,8 +333,10 @@ class NavigationEnv(Env):
         a = jnp.clip(action, -1.0, 1.0)
         a_exec = a + cfg.action_noise_std * jax.random.normal(k_noise, (2,)) if cfg.action_noise_std > 0 else a
         ctrl = jnp.clip(a_exec, -1.0, 1.0) * self.action_limits
-        at_min = state.metrics["inserted_mm"] <= cfg.initial_insertion_mm
-        ctrl = ctrl.at[0].set(jnp.where(at_min & (ctrl[0] < 0.0), 0.0, ctrl[0]))
+        # Retraction stops at initial_insertion_mm: the speed is limited so that this frame's travel
+        # ends there (zeroing it only once the wire is at the limit let one frame retract 4.7 mm past it).
+        v_floor = jnp.minimum(0.0, (cfg.initial_insertion_mm - state.metrics["inserted_mm"]) / self.frame_s)
+        ctrl = ctrl.at[0].set(jnp.maximum(ctrl[0], v_floor))
         data, stats = self.physics.substeps(m, state.pipeline_state, ctrl, self.substeps, sdf_fn)
         wire = self.physics.readout(m, data, sdf_fn)
 
