@@ -36,6 +36,20 @@ def test_rollout_scan_and_closed_form_agree():
         np.testing.assert_allclose(a, b, atol=2e-3, rtol=1e-5)
 
 
+def test_heading_gain_scales_the_turn_in_every_rollout_form():
+    # theta+ = theta + g omega dt: the same as the method's model (g = 1) driven by g omega.
+    rng = np.random.default_rng(1)
+    h, g = 12, -0.3
+    mats = K.rollout_matrices(h, DT, A)
+    x0 = jnp.asarray(rng.normal(size=5) * [10, 10, 10, 10, 2])
+    us = jnp.asarray(rng.uniform([-35, -3.14], [35, 3.14], (h, 2)))
+    scaled = us.at[:, 1].multiply(g)
+    want = np.asarray(K.rollout(x0, scaled, DT, A))
+    np.testing.assert_allclose(np.asarray(K.rollout(x0, us, DT, A, g)), want, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(K.rollout_closed_form(x0, us, mats, g)), want, atol=2e-3, rtol=1e-5)
+    np.testing.assert_allclose(float(K.step(x0, us[0], DT, A, g)[4]), float(x0[4] + g * us[0, 1] * DT), atol=1e-6)
+
+
 def test_position_lags_control_by_one_step():
     # x_1 depends only on x_0 (integrates the previous velocity); x_2 on v_0 but not omega_0.
     mats = K.rollout_matrices(5, DT, A)

@@ -193,7 +193,8 @@ def test_keep_starts_prunes_after_the_homotopy_rounds():
     assert d.max() <= cfg.d_max_mm * (1 + 1e-3)
 
 
-def test_gauss_newton_model_matches_the_residual_jacobian():
+@pytest.mark.parametrize("gain", [1.0, -0.3])  # the method's heading model, and a J-tip's (rotation turns it back)
+def test_gauss_newton_model_matches_the_residual_jacobian(gain):
     # The structured O(H^2) model equals J^T J (+ the AL rows) built from jax.jacfwd of the residuals.
     cfg = SMALL
     h = cfg.horizon
@@ -205,9 +206,10 @@ def test_gauss_newton_model_matches_the_residual_jacobian():
                                                      q=jnp.asarray([0.04, 0.03, 1e-3, 2e-3, 1.0]))
     mats = K.rollout_matrices(h, cfg.dt_s, cfg.smoothing)
     d = nmpc._Data(x0, jnp.asarray([20.0, 0.5]), x_ref, K.polyline_segments(path), nmpc._state_weights(cfg, w),
-                   (1 - w.lambda_mpc) * w.r, w.r, jnp.full((h - 1,), cfg.d_max_mm * (1 - cfg.d_backoff)))
+                   (1 - w.lambda_mpc) * w.r, w.r, jnp.full((h - 1,), cfg.d_max_mm * (1 - cfg.d_backoff)),
+                   jnp.asarray(gain))
     # Around the centreline-following controls, so that the tip leaves the tube late in the horizon.
-    u = nmpc.reference_controls(cfg, x0, x_ref) + jnp.asarray(rng.normal(size=(h, 2)) * [3.0, 0.3])
+    u = nmpc.reference_controls(cfg, x0, x_ref, gain) + jnp.asarray(rng.normal(size=(h, 2)) * [3.0, 0.3])
     mu = jnp.where(jnp.arange(h - 1) % 2 == 0, 3.0, 0.0)
     rho = jnp.full((h - 1,), 10.0)
     grad, hess, metric = jax.jit(lambda d, u, mu, rho: nmpc._gauss_newton(cfg, mats, d, u, mu, rho))(d, u, mu, rho)
@@ -381,12 +383,12 @@ def _near_wall_step():
     path = jnp.stack([jnp.linspace(0.0, 120.0, 41), jnp.zeros(41)], -1)
 
     @jax.jit
-    def step(x0, u_rl, lam):
+    def step(x0, u_rl, lam, gain):  # gain: the heading gain g, always passed (one compiled program)
         w = nmpc.cost_weights(cfg, jnp.float64)._replace(lambda_mpc=lam)
         act = refine(lambda obs, c: (u_rl, c), cfg, w)
-        u, _, info = act(jnp.zeros(1), init_carry((), cfg, (), jnp.float64), x0, path)
+        u, _, info = act(jnp.zeros(1), init_carry((), cfg, (), jnp.float64), x0, path, gain)
         x_ref = K.reference_trajectory(x0, path, cfg.horizon, cfg.dt_s, cfg.v_ref_mm_s)
-        sol = nmpc.solve(cfg, x0, u_rl, x_ref, path, None, w)
+        sol = nmpc.solve(cfg, x0, u_rl, x_ref, path, None, w, gain)
         return u, info, sol.u, x_ref
 
     @jax.jit
@@ -403,7 +405,7 @@ def test_refined_action_depends_on_lambda_near_the_tube_boundary(offset_mm):
     x0 = jnp.asarray([20.0, offset_mm, 0.0, 0.0, 1.33])
     u_rl = jnp.asarray([30.0, -2.0])
     braking_d = offset_mm  # at rest: stopping leaves the tip where it is
-    out = {lam: step(x0, u_rl, lam) for lam in (0.1, 1.0)}
+    out = {lam: step(x0, u_rl, lam, 1.0) for lam in (0.1, 1.0)}
     zero = jnp.zeros((cfg.horizon, 2))
     for lam, (u, info, plan, x_ref) in out.items():
         assert float(info.box_violation) <= 1e-9 and float(info.curvature_violation_rad_s) <= 1e-9
@@ -419,6 +421,23 @@ def test_refined_action_depends_on_lambda_near_the_tube_boundary(offset_mm):
     assert float(jnp.max(jnp.abs(u1 - u2))) > 5e-3
     assert float(jnp.max(jnp.abs(p1 - p2))) > 1e-1
     assert float(cost(p2, x0, u_rl, xr, 1.0)) < float(cost(p1, x0, u_rl, xr, 1.0))
+
+
+def test_heading_gain_minus_one_solves_the_mirror_image():
+    """With g = -1 rotation turns the heading the other way, so the problem mirrored about the (straight)
+    centreline is solved by the same controls: checks that g reaches the rollout, the Gauss-Newton model,
+    the centreline-following start and the selection alike (every start of the default config)."""
+    step, _, path = _near_wall_step()
+    x0 = jnp.asarray([20.0, 10.9, 0.0, 0.0, 1.33])
+    mirror = jnp.asarray([1.0, -1.0, 1.0, -1.0, -1.0])
+    u_rl, lam = jnp.asarray([30.0, -2.0]), 0.3
+    u, info, plan, _ = step(x0, u_rl, lam, 1.0)
+    u_m, info_m, plan_m, _ = step(x0 * mirror, u_rl, lam, -1.0)
+    np.testing.assert_allclose(np.asarray(u_m), np.asarray(u), atol=1e-7)
+    np.testing.assert_allclose(np.asarray(plan_m), np.asarray(plan), atol=1e-7)
+    np.testing.assert_allclose(np.asarray(info_m.plan_xy), np.asarray(info.plan_xy) * [1.0, -1.0], atol=1e-7)
+    # and g = -1 is not g = 1 there (the unmirrored state with the other gain plans differently)
+    assert float(jnp.max(jnp.abs(step(x0, u_rl, lam, -1.0)[2] - plan))) > 1e-2
 
 
 def test_every_matrix_product_of_a_solve_is_traced_at_full_precision():

@@ -61,3 +61,20 @@ def heading(direction: jax.Array, rot: jax.Array) -> jax.Array:
     """Image-plane heading angle (...,) in rad of 3D directions (..., 3): atan2(dv, du)."""
     d = project(direction, rot)
     return jnp.arctan2(d[..., 1], d[..., 0])
+
+
+def heading_gain(direction: jax.Array, axis: jax.Array, rot: jax.Array) -> jax.Array:
+    """d heading / d phi (...,): how fast the image-plane heading of ``direction`` (..., 3) turns when
+    it rotates by phi about ``axis`` (..., 3) (right-handed; both need not be unit vectors).
+
+    For a J-tip wire, ``direction`` is the tip's and ``axis`` the wire's just proximal to the J: the
+    wire's rotation turns the projected tip heading by this many rad per rad (the kinematic model's
+    heading gain, :mod:`~endojax.control.kinematic`). Closed form: with p = P d and q = P (a x d),
+    d/dphi atan2(p_v, p_u) = (p_u q_v - p_v q_u) / |p|^2; 0 where the direction points along the beam.
+    """
+    a = axis / jnp.linalg.norm(axis, axis=-1, keepdims=True)
+    p = project(direction, rot)
+    q = project(jnp.cross(a, direction), rot)
+    p2 = jnp.sum(p * p, axis=-1)
+    tiny = 1e-12 * jnp.sum(direction * direction, axis=-1)
+    return jnp.where(p2 > tiny, (p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0]) / jnp.maximum(p2, tiny), 0.0)

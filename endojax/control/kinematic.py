@@ -11,6 +11,11 @@ heading in the image plane), control ``u = [v_insert_mm_s, omega_rad_s]``. One s
     theta+ = theta + omega * dt
 
 with the smoothing factor ``a`` in (0, 1) (a first-order low-pass on the tip velocity).
+The method's model turns the heading by ``omega * dt``; ``heading_gain`` g generalises it to
+``theta+ = theta + g * omega * dt`` (g = 1 is the method's model): rotating a J-tip wire about its
+own axis turns the *projected* tip heading by g rad per rad, with g from the J's 3D shape
+(:func:`~endojax.anatomy.projection.heading_gain`; on the default arch g lies in about -0.35 .. 0.1).
+The solvers take g per instance (it is just the omega entering the heading scaled by g).
 
 Because ``theta`` is a cumulative sum of ``omega`` and the velocity a linear filter of
 ``v * [cos theta, sin theta]``, a whole rollout is a few small matrix products
@@ -68,7 +73,7 @@ def full_precision(fn):
 _TINY_MM2 = 1e-12
 
 
-def step(x: jax.Array, u: jax.Array, dt_s: float, smoothing: float) -> jax.Array:
+def step(x: jax.Array, u: jax.Array, dt_s: float, smoothing: float, heading_gain=1.0) -> jax.Array:
     """One step of the tip model.
 
     Args:
@@ -76,6 +81,7 @@ def step(x: jax.Array, u: jax.Array, dt_s: float, smoothing: float) -> jax.Array
       u: (..., 2) control [v_insert_mm_s, omega_rad_s].
       dt_s: step length in s.
       smoothing: the factor ``a`` in (0, 1).
+      heading_gain: () or (...) g, rad of projected heading per rad of rotation (1: the method's model).
 
     Returns:
       (..., 5) next state.
@@ -89,25 +95,26 @@ def step(x: jax.Array, u: jax.Array, dt_s: float, smoothing: float) -> jax.Array
             py + vy * dt_s,
             a * v * jnp.cos(th) + (1.0 - a) * vx,
             a * v * jnp.sin(th) + (1.0 - a) * vy,
-            th + om * dt_s,
+            th + heading_gain * om * dt_s,
         ],
         axis=-1,
     )
 
 
-def rollout(x0: jax.Array, us: jax.Array, dt_s: float, smoothing: float) -> jax.Array:
+def rollout(x0: jax.Array, us: jax.Array, dt_s: float, smoothing: float, heading_gain=1.0) -> jax.Array:
     """States along a control sequence by repeated :func:`step` (``lax.scan``).
 
     Args:
       x0: (5,) initial state.
       us: (H, 2) controls u_0 .. u_{H-1}.
+      heading_gain: () g (see :func:`step`).
 
     Returns:
       (H + 1, 5) states x_0 .. x_H.
     """
 
     def body(x, u):
-        x_next = step(x, u, dt_s, smoothing)
+        x_next = step(x, u, dt_s, smoothing, heading_gain)
         return x_next, x_next
 
     _, xs = jax.lax.scan(body, x0, us)
@@ -230,18 +237,19 @@ def rollout_jacobian(x0: jax.Array, v: jax.Array, omega: jax.Array, mats: Rollou
     return comps, d_v, d_w
 
 
-def rollout_closed_form(x0: jax.Array, us: jax.Array, mats: RolloutMatrices) -> jax.Array:
+def rollout_closed_form(x0: jax.Array, us: jax.Array, mats: RolloutMatrices, heading_gain=1.0) -> jax.Array:
     """Same as :func:`rollout`, without a sequential loop.
 
     Args:
       x0: (5,) initial state.
       us: (H, 2) controls.
       mats: from :func:`rollout_matrices` with the same H, dt and smoothing.
+      heading_gain: () g (see :func:`step`).
 
     Returns:
       (H + 1, 5) states x_0 .. x_H.
     """
-    return jnp.stack(rollout_components(x0, us[:, 0], us[:, 1], mats), axis=-1)
+    return jnp.stack(rollout_components(x0, us[:, 0], heading_gain * us[:, 1], mats), axis=-1)
 
 
 # ----------------------------------------------------------------------------- polyline

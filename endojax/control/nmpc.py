@@ -324,44 +324,48 @@ def _state_weights(config: NMPCConfig, w: CostWeights) -> jax.Array:
 
 
 @kinematic.full_precision
-def objective(config: NMPCConfig, u, x0, u_rl, x_ref, weights: CostWeights | None = None):
+def objective(config: NMPCConfig, u, x0, u_rl, x_ref, weights: CostWeights | None = None, heading_gain=1.0):
     """The NMPC objective J(u) (no constraint terms) and the predicted states.
 
     Args:
-      u: (H, 2) controls; x0: (5,); u_rl: (2,); x_ref: (H + 1, 5).
+      u: (H, 2) controls; x0: (5,); u_rl: (2,); x_ref: (H + 1, 5); heading_gain: () g of the
+        model (:mod:`~endojax.control.kinematic`; 1 is the method's model).
 
     Returns:
       (J (), x (H + 1, 5)).
     """
     w = cost_weights(config, u.dtype) if weights is None else weights
     mats = kinematic.rollout_matrices(config.horizon, config.dt_s, config.smoothing)
-    x = kinematic.rollout_closed_form(x0, u, mats)
+    x = kinematic.rollout_closed_form(x0, u, mats, heading_gain)
     err = x[1:] - x_ref[1:]
     j = jnp.sum(_state_weights(config, w) * err**2) + (1.0 - w.lambda_mpc) * jnp.sum(w.r * (u - u_rl) ** 2)
     return j, x
 
 
-def reference_controls(config: NMPCConfig, x0: jax.Array, x_ref: jax.Array) -> jax.Array:
-    """(H, 2) controls that follow the reference: its speed, and the turn rate of its heading.
+def reference_controls(config: NMPCConfig, x0: jax.Array, x_ref: jax.Array, heading_gain=1.0) -> jax.Array:
+    """(H, 2) controls that follow the reference: its speed, and the turn rate of its heading
+    (divided by the heading gain g; 0 where |g| < 1e-3, as rotation then barely turns the heading).
 
     Used as the second start of the multi-start (projected onto the admissible set by the solver).
     """
     speed = jnp.sqrt(jnp.sum(x_ref[:-1, 2:4] ** 2, axis=-1))
     heading = jnp.concatenate([x0[4:5], x_ref[1:, 4]])
-    omega = jnp.diff(heading) / config.dt_s
+    g = jnp.asarray(heading_gain, x_ref.dtype)
+    weak = jnp.abs(g) < 1e-3
+    omega = jnp.where(weak, 0.0, jnp.diff(heading) / (config.dt_s * jnp.where(weak, 1.0, g)))
     return jnp.stack([speed, omega], axis=-1)
 
 
 START_NAMES = ("reference", "still", "retract")
 
 
-def _extra_start(config: NMPCConfig, name: str, x0, u_rl, x_ref) -> jax.Array:
+def _extra_start(config: NMPCConfig, name: str, x0, u_rl, x_ref, heading_gain=1.0) -> jax.Array:
     """(H, 2) an extra initial guess: "reference" (centreline-following controls, see
     :func:`reference_controls`), "still" (u = 0: either sign of v is one step away), or
     "retract" (the intent with v reversed on the first half of the horizon)."""
     h = config.horizon
     if name == "reference":
-        return reference_controls(config, x0, x_ref)
+        return reference_controls(config, x0, x_ref, heading_gain)
     if name == "still":
         return jnp.zeros((h, 2), x0.dtype)
     if name == "retract":
@@ -380,10 +384,11 @@ class _Data(NamedTuple):
     rw: jax.Array  # (2,) (1 - lambda) r
     r: jax.Array  # (2,) r: the metric of the projected intent
     dm: jax.Array  # (H - 1,) the AL's aim (1 - d_backoff) d_max at x_2..x_H
+    gain: jax.Array  # () heading gain g: theta_{k+1} = theta_k + g omega_k dt
 
 
 def _predict(mats, d: _Data, u):
-    return kinematic.rollout_components(d.x0, u[:, 0], u[:, 1], mats)
+    return kinematic.rollout_components(d.x0, u[:, 0], d.gain * u[:, 1], mats)
 
 
 def _cost(d: _Data, comps, u):
@@ -444,14 +449,14 @@ def _metric(config, mats, d: _Data, speed, w_al):
     Args:
       speed: (H,) |v_k| in mm/s at the point; w_al: (H,) from :func:`_al_position_weights`.
     """
-    h, dt = config.horizon, config.dt_s
-    dtype = speed.dtype
+    h, dtype = config.horizon, speed.dtype
+    dt = config.dt_s * jnp.abs(d.gain)  # omega enters the heading as g omega
     pos = jnp.asarray(mats.position[1:], dtype)  # (H, H) [k, j] for states x_1..x_H
     vel = jnp.asarray(mats.velocity[1:], dtype)
     idx = np.arange(h)
     later = jnp.asarray(idx[:, None] > idx[None, :], dtype)  # [j, a] = j > a
-    head = dt * (idx[None, :] < idx[:, None] + 1)  # [k, a] = dt [a < k], k = 1..H
-    head_w = jnp.asarray(head * head.sum(axis=1, keepdims=True), dtype)  # head[k, a] * sum_b head[k, b]
+    head = config.dt_s * (idx[None, :] < idx[:, None] + 1)  # [k, a] = dt [a < k], k = 1..H
+    head_w = jnp.asarray(head * head.sum(axis=1, keepdims=True), dtype) * d.gain**2  # head[k, a] sum_b head[k, b]
     col = 1.0 + jnp.asarray(dt * idx, dtype) * speed  # column sums of |J| per v_j: itself and the omegas before it
     wp = jnp.maximum(d.sw[:, 0], d.sw[:, 1]) + w_al
     wv = jnp.maximum(d.sw[:, 2], d.sw[:, 3])
@@ -580,12 +585,13 @@ def _consts(horizon: int, dt_s: float, smoothing: float) -> _Consts:
     )
 
 
-def _rollout_many(k: _Consts, x0, v, w):
-    """Closed-form rollout of C control sequences v, w (C, H) -> five (C, H + 1) arrays (two products)."""
+def _rollout_many(k: _Consts, x0, v, w, gain):
+    """Closed-form rollout of C control sequences v, w (C, H) -> five (C, H + 1) arrays (two products);
+    gain: () the heading gain g."""
     dtype = v.dtype
     c = v.shape[0]
     n = k.decay.shape[0]
-    theta = x0[4] + w @ jnp.asarray(k.heading_t, dtype)
+    theta = x0[4] + gain * (w @ jnp.asarray(k.heading_t, dtype))
     cx = v * jnp.cos(theta[:, :-1])
     cy = v * jnp.sin(theta[:, :-1])
     pv = jnp.concatenate([cx, cy], axis=0) @ jnp.asarray(k.pv_t, dtype)  # (2C, 2 (H + 1))
@@ -634,7 +640,7 @@ def _g_of_d2(d2, dm):
 
 def _al_many(config, k: _Consts, d: _Data, u, mu, rho):
     """AL values (C,), d_C residuals g (C, H - 1) and costs J (C,) of candidates u (C, H, 2)."""
-    comps = _rollout_many(k, d.x0, u[..., 0], u[..., 1])
+    comps = _rollout_many(k, d.x0, u[..., 0], u[..., 1], d.gain)
     j = jnp.sum(d.rw * (u - d.u_rl) ** 2, axis=(1, 2))
     for i in range(5):
         j = j + jnp.sum(d.sw[:, i] * (comps[i][:, 1:] - d.x_ref[1:, i]) ** 2, axis=1)
@@ -662,14 +668,15 @@ def _gauss_newton(config, mats, d: _Data, u, mu, rho):
     dtype = u.dtype
     k = _consts(h, config.dt_s, config.smoothing)
     v, w = u[:, 0], u[:, 1]
-    comps = [a[0] for a in _rollout_many(k, d.x0, v[None], w[None])]
+    comps = [a[0] for a in _rollout_many(k, d.x0, v[None], w[None], d.gain)]
     cos, sin = jnp.cos(comps[4][:-1]), jnp.sin(comps[4][:-1])
     c, s = v * cos, v * sin
     pos, vel = jnp.asarray(k.pos1, dtype), jnp.asarray(k.vel1, dtype)
     # d/domega of the x, y, vx, vy rows: one product with the constant triangle.
     aft = jnp.concatenate([pos * s, pos * c, vel * s, vel * c], axis=0) @ jnp.asarray(k.later, dtype)
     jv = [pos * cos, pos * sin, vel * cos, vel * sin]
-    jw = [-dt * aft[:h], dt * aft[h : 2 * h], -dt * aft[2 * h : 3 * h], dt * aft[3 * h :]]
+    gdt = dt * d.gain  # d theta_j / d omega_a = g dt [a < j]
+    jw = [-gdt * aft[:h], gdt * aft[h : 2 * h], -gdt * aft[2 * h : 3 * h], gdt * aft[3 * h :]]
     # d_C rows at x_2..x_H: gradient of g in p at the nearest point of the centreline (envelope).
     d2, dx, dy = _segment_table(comps[0][2:], comps[1][2:], d.seg)
     first = jnp.arange(d2.shape[-1]) == jnp.argmin(d2, axis=-1)[:, None]  # one-hot, not a gather
@@ -687,7 +694,7 @@ def _gauss_newton(config, mats, d: _Data, u, mu, rho):
     wn = jnp.where(near, jnp.where(active, rho, jnp.minimum(rho, config.near_rho)), 0.0)
     zero = jnp.zeros((h, h), dtype)
     jac_v = jnp.concatenate(jv + [zero, jgv], axis=0)  # (5H + H - 1, H)
-    jac_w = jnp.concatenate(jw + [jnp.asarray(k.head1, dtype), jgw], axis=0)
+    jac_w = jnp.concatenate(jw + [d.gain * jnp.asarray(k.head1, dtype), jgw], axis=0)
     jac = jnp.stack([jac_v, jac_w], axis=-1).reshape(-1, 2 * h)
     err = jnp.stack([comps[i][1:] - d.x_ref[1:, i] for i in range(5)], axis=0)  # (5, H)
     sw2 = 2.0 * d.sw.T  # (5, H)
@@ -898,6 +905,7 @@ def solve(
     path_xy: jax.Array,
     warm: WarmStart | None = None,
     weights: CostWeights | None = None,
+    heading_gain=1.0,
 ) -> Solution:
     """Solve one NMPC instance with a fixed amount of work (jit / vmap / grad friendly).
 
@@ -909,6 +917,8 @@ def solve(
       path_xy: (M, 2) centreline polyline in mm for d_C.
       warm: a :func:`shift`-ed previous solution, or None / :func:`cold_start` for a cold start.
       weights: cost weights to use instead of the config's (e.g. to differentiate through them).
+      heading_gain: () the model's heading gain g, rad of projected tip heading per rad of rotation
+        (1, the default, is the method's model; see :mod:`~endojax.control.kinematic`).
 
     Returns:
       :class:`Solution`.
@@ -938,7 +948,10 @@ def solve(
         rw=(1.0 - w.lambda_mpc) * w.r,
         r=w.r,
         dm=jnp.full((h - 1,), (1.0 - config.d_backoff) * config.d_max_mm, dtype),
+        gain=jnp.asarray(heading_gain, dtype),
     )
+    if d.gain.shape != ():
+        raise ValueError(f"solve: heading_gain must be a scalar per instance; got shape {d.gain.shape}")
     r_metric = jnp.broadcast_to(w.r, (h, 2))
 
     warm = cold_start(config, dtype) if warm is None else warm
@@ -946,7 +959,7 @@ def solve(
     mu0 = jnp.where(warm.valid, warm.multipliers, jnp.zeros((h - 1,), dtype))
     starts = [u_first]
     for name in config.starts:
-        starts.append(_extra_start(config, name, x0, u_rl, x_ref))
+        starts.append(_extra_start(config, name, x0, u_rl, x_ref, d.gain))
     u0 = project_fused(jnp.stack(starts), lo, hi, kappa, eps, r_metric)
     mu0 = jnp.broadcast_to(mu0, (len(starts), h - 1))
 
@@ -987,7 +1000,7 @@ def solve(
     stat_all = jnp.concatenate([out[2], out[2], out[2][:1]] + [out[2]] * n_t, axis=0)
 
     # Cost and d_C violation (all segments) of every start's result: one batched rollout.
-    comps = _rollout_many(k, x0, u_all[..., 0], u_all[..., 1])
+    comps = _rollout_many(k, x0, u_all[..., 0], u_all[..., 1], d.gain)
     j_all = jnp.sum(d.rw * (u_all - u_rl) ** 2, axis=(1, 2))
     for i in range(5):
         j_all = j_all + jnp.sum(d.sw[:, i] * (comps[i][:, 1:] - x_ref[1:, i]) ** 2, axis=1)
@@ -1032,7 +1045,7 @@ def solve(
 
         def polished(uu):
             uu, _ = jax.lax.scan(polish, uu, None, length=int(config.polish_iterations))
-            comps_p = _rollout_many(k, x0, uu[None, :, 0], uu[None, :, 1])
+            comps_p = _rollout_many(k, x0, uu[None, :, 0], uu[None, :, 1], d.gain)
             xx = jnp.stack([c[0] for c in comps_p], axis=-1)
             jj = jnp.sum(d.rw * (uu - u_rl) ** 2) + jnp.sum(d.sw * (xx[1:] - x_ref[1:]) ** 2)
             dist_p = jnp.sqrt(_min_sq_distance(xx[2:, 0], xx[2:, 1], d.seg))
@@ -1072,7 +1085,7 @@ def _solve_fista(config, mats, d: _Data, u0, mu0, lo, hi) -> Solution:
     pick = lambda a: a[best]  # noqa: E731
     u, mu = pick(u_all), pick(mu_all)
     last_mu, last_rho, metric = pick(last_mu), pick(last_rho), pick(metric)
-    x = kinematic.rollout_closed_form(x0, u, mats)
+    x = kinematic.rollout_closed_form(x0, u, mats, d.gain)
     # Stationarity of the final AL subproblem in its metric (unit step).
     grad = jax.grad(lambda uu: _al(config, mats, d, uu, last_mu, last_rho))(u)
     u_test = project(u - grad / metric, lo, hi, kappa, eps, metric)
@@ -1089,11 +1102,14 @@ def _solve_fista(config, mats, d: _Data, u0, mu0, lo, hi) -> Solution:
     )
 
 
-def solve_batch(config, x0, u_rl, x_ref, path_xy, warm=None, weights=None) -> Solution:
-    """:func:`solve` vmapped over a leading batch axis (B, ...) of the arrays; weights are shared."""
+def solve_batch(config, x0, u_rl, x_ref, path_xy, warm=None, weights=None, heading_gain=1.0) -> Solution:
+    """:func:`solve` vmapped over a leading batch axis (B, ...) of the arrays; weights are shared;
+    heading_gain () shared or (B,) per instance."""
     if warm is None:
         warm = jax.vmap(lambda _: cold_start(config, x0.dtype))(jnp.arange(x0.shape[0]))
-    return jax.vmap(lambda a, b, c, e, f: solve(config, a, b, c, e, f, weights))(x0, u_rl, x_ref, path_xy, warm)
+    gain = jnp.broadcast_to(jnp.asarray(heading_gain, x0.dtype), x0.shape[:1])
+    return jax.vmap(lambda a, b, c, e, f, g: solve(config, a, b, c, e, f, weights, g))(
+        x0, u_rl, x_ref, path_xy, warm, gain)
 
 
 __all__ = [

@@ -91,16 +91,18 @@ def refine(
       ``act_refined(obs, carry, tip_state, path_xy) -> (u_exec, carry, info)`` where carry is a
       :class:`RefineCarry` (start from :func:`init_carry`), ``tip_state`` is (..., 5)
       [x, y, vx, vy, theta] in mm, mm/s, rad with the same batch shape as ``u_RL``, and
-      ``path_xy`` is (..., M, 2) (or (M, 2), shared) the projected centreline to the target in mm.
+      ``path_xy`` is (..., M, 2) (or (M, 2), shared) the projected centreline to the target in mm;
+      ``heading_gain`` () or (...) is the model's g (1: the method's model; the env's
+      ``state.info["heading_gain"]`` is the J-tip's, see :mod:`~endojax.control.kinematic`).
     """
     config = nmpc.default_config() if config is None else config
     h = config.horizon
 
-    def solve_one(x0, u_rl, path, warm):
+    def solve_one(x0, u_rl, path, warm, gain):
         x_ref = kinematic.reference_trajectory(x0, path, h, config.dt_s, config.v_ref_mm_s)
-        return nmpc.solve(config, x0, u_rl, x_ref, path, warm, weights)
+        return nmpc.solve(config, x0, u_rl, x_ref, path, warm, weights, gain)
 
-    def act_refined(obs, carry: RefineCarry, tip_state: jax.Array, path_xy: jax.Array):
+    def act_refined(obs, carry: RefineCarry, tip_state: jax.Array, path_xy: jax.Array, heading_gain=1.0):
         u_rl, policy_carry = act(obs, carry.policy)
         batch = tip_state.shape[:-1]
         if tip_state.shape[-1] != 5 or u_rl.shape != batch + (2,):
@@ -125,6 +127,7 @@ def refine(
             flat(u_rl.astype(dtype), (2,)),
             flat(path_xy.astype(dtype), path_xy.shape[-2:]),
             warm,
+            flat(jnp.broadcast_to(jnp.asarray(heading_gain, dtype), batch), ()),
         )
         new_warm = jax.vmap(nmpc.shift)(sol)
         unflat = lambda a: jnp.reshape(a, batch + a.shape[1:])  # noqa: E731

@@ -20,7 +20,8 @@ projected insertion point): image-plane coordinates of `n_tracking` points along
 wire for the current and previous frame, the target's image position, the previous action.
 `state.info` also carries the MPC's inputs: `tip_state` = [x, y, vx, vy, theta] (mm, mm/s, rad)
 in the image plane, and `path_xy` (P, 2) mm, the projected centreline path to the target.
-`wire_points_mm` (n+1, 3) is the wire polyline (proximal end to tip) for renderers and plots.
+`wire_points_mm` (n+1, 3) is the wire polyline (proximal end to tip) for renderers and plots, and
+for `env.heading_gain(info)` (how wire rotation turns the projected tip heading).
 `make_env(..., observation="image")` appends a rendered fluoroscopy frame (`env.image_obs`).
 """
 
@@ -222,6 +223,17 @@ class NavigationEnv(Env):
         if missing or not targets:
             raise ValueError(f"targets={tuple(targets)}: unknown {missing}; the anatomy has {names}")
         return jnp.asarray([names.index(t) for t in targets], jnp.int32)
+
+    def heading_gain(self, info: dict[str, Any]) -> jax.Array:
+        """() the tip model's heading gain in this state: rad the projected tip heading turns per rad
+        of wire rotation (:func:`~endojax.anatomy.projection.heading_gain` of the tip segment about
+        the last body segment, from `info["wire_points_mm"]`; the method's kinematic model assumes 1).
+        Batched states: vmap it."""
+        pts = info["wire_points_mm"]
+        k = self.wire.n_tip
+        tip = pts[-1] - pts[-2]
+        axis = pts[-k - 1] - pts[-k - 2]
+        return projection.heading_gain(tip, axis, self.rot)
 
     # --------------------------------------------------------------- Brax interface
     @property
