@@ -14,7 +14,8 @@ with the smoothing factor ``a`` in (0, 1) (a first-order low-pass on the tip vel
 The method's model turns the heading by ``omega * dt``; ``heading_gain`` g generalises it to
 ``theta+ = theta + g * omega * dt`` (g = 1 is the method's model): rotating a J-tip wire about its
 own axis turns the *projected* tip heading by g rad per rad, with g from the J's 3D shape
-(:func:`~endojax.anatomy.projection.heading_gain`; on the default arch g lies in about -0.35 .. 0.1).
+(:func:`~endojax.anatomy.projection.heading_gain`; along a scripted push on the default arch g was
+0 .. -0.32, and it grows large where the tip points nearly along the beam).
 The solvers take g per instance (it is just the omega entering the heading scaled by g).
 
 Because ``theta`` is a cumulative sum of ``omega`` and the velocity a linear filter of
