@@ -3,7 +3,8 @@ mild randomisation, 80 steps) refined by the experiments' fast NMPC (H 20, v_min
 heading model (g = 1) or the J-tip's heading gain g = env.heading_gain(info) (per lane and step), and theta the
 J's pointing or (motion) the direction of the tip's last displacement where it moved faster than 5 mm/s.
 As benchmarks/raw/cpu_session10_2026-12-14/refine_scripted_lcca.txt, whose plain and g = 1 rows it reproduces.
-Run: python refine_heading_gain.py [d_max_mm] [rows], rows like "plain,0:1,0:env,0.1:env:motion" (lambda:g[:motion]).
+Run: python refine_heading_gain.py [d_max_mm] [rows] [v_min_mm_s], rows like "plain,0:1,0:env,0.1:env:motion"
+(lambda:g[:motion]); v_min the NMPC's least insertion speed (the experiments' 0: no retraction).
 """
 import json
 import sys
@@ -22,7 +23,8 @@ rows = (sys.argv[2] if len(sys.argv) > 2 else "plain,0:1,0:env,0.1:1,0.1:env,0.3
 E.enable_compilation_cache(".jax_cache")
 preset = E.experiment_preset(False)
 env = E.experiment_env(preset)
-ncfg = E.nmpc_config_for_env(env, **{**dict(preset.nmpc_kw), "d_max_mm": d_max})
+v_min = float(sys.argv[3]) if len(sys.argv) > 3 else E.NMPC_V_MIN_MM_S
+ncfg = E.nmpc_config_for_env(env, **{**dict(preset.nmpc_kw), "d_max_mm": d_max, "v_min_mm_s": v_min})
 VARIANTS = [(0.45, 1.0), (0.55, 1.0), (0.65, 1.0), (0.55, 0.7), (0.65, 0.7)]
 keys = E.keys_for_target(env, "lcca", 2, 0)
 turn = jnp.asarray([v[0] for v in VARIANTS] * 2, jnp.float32)
@@ -71,7 +73,7 @@ def run(lam, refine_on, use_gain, use_motion):
 
 
 out = {}
-print(f"d_max {d_max} mm")
+print(f"d_max {d_max} mm, v_min {v_min} mm/s")
 for row in rows:
     parts = row.split(":")
     lam, on = (0.0, False) if parts[0] == "plain" else (float(parts[0]), True)
@@ -83,5 +85,5 @@ for row in rows:
              g_min_median_max=[round(float(q), 2) for q in np.quantile(gs, [0, 0.5, 1])] if ug else None)
     out[row] = r
     print(row, f"{time.time() - t0:.0f} s", r, flush=True)
-tag = "_motion" if any("motion" in r for r in rows) else ""
-json.dump({"d_max_mm": d_max, "rows": out}, open(f"refine_heading_gain_dmax{d_max:g}{tag}.json", "w"), indent=1)
+tag = ("_motion" if any("motion" in r for r in rows) else "") + (f"_vmin{v_min:g}" if v_min else "")
+json.dump({"d_max_mm": d_max, "v_min_mm_s": v_min, "rows": out}, open(f"refine_heading_gain_dmax{d_max:g}{tag}.json", "w"), indent=1)
