@@ -82,12 +82,12 @@ def load_policy_params(source: str | Path, export_dir: Optional[str | Path] = No
     """
     import flax.serialization
 
+    from endojax.agents.checkpoint import latest_checkpoint
     from endojax.agents.policy import export_policy, load_policy
 
-    from endojax.agents.checkpoint import latest_checkpoint
-
     src = Path(source)
-    if not (src / "policy.json").exists() and latest_checkpoint(src) is None and (src / "policy" / "policy.json").exists():
+    shipped = (src / "policy" / "policy.json").exists() and latest_checkpoint(src) is None
+    if shipped and not (src / "policy.json").exists():
         src = src / "policy"  # a run folder shipped without its checkpoints (as the device scripts send it back)
     if not (src / "policy.json").exists():
         out = Path(export_dir) if export_dir is not None else Path(tempfile.mkdtemp(prefix="endojax-policy-"))
