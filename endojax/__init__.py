@@ -7,13 +7,20 @@ modulus in pascals (Pa = uN/mm^2), density in g/mm^3, angles in radians.
 The public API is importable from here (loaded on first use, so `import endojax` stays cheap):
 
     from endojax import make_arch, VesselTree, GuidewireConfig, NavigationEnv, make_train, load_policy, refine
+
+Importing endojax sets its XLA:CPU flag defaults in ``XLA_FLAGS`` (:mod:`endojax.compilation`; faster
+compiles on CPU; ``ENDOJAX_XLA_CPU_DEFAULTS=0`` leaves XLA's own).
 """
 
 from __future__ import annotations
 
 import importlib
 
+from endojax import compilation as _compilation
+
 __version__ = "0.1.0"
+
+_compilation.apply_cpu_defaults()  # before any JAX backend starts (XLA reads XLA_FLAGS once)
 
 _EXPORTS = {
     "VesselTree": "endojax.anatomy.vessel",

@@ -578,11 +578,11 @@ HELD_OUT_SEED = 2026  # generated arches for the generalisation row (training us
 # 11-16 mm); it does not bound the tip inside the 3-6 mm branches (a per-point, radius-aware
 # bound would; see docs/experiments.md).
 D_MAX_MM = 12.0
-# No retraction by the refinement [mm/s]. The env zeroes a retraction only when the wire is
-# already at its initial insertion at the start of the step, so one step at -35 mm/s from 20.5 mm
-# pulls the J-tip into the introducer. With the env before commit a8dcfef that was a penetration
-# failure (quick run with the env's limits: every "ours" episode failed in its first steps); the
-# 5 ms env no longer fails in a random-action probe, so this may be lifted (docs/experiments.md).
+# No retraction by the refinement [mm/s]. Measured necessary with the env before commit a8dcfef
+# (quick run with the env's limits: every "ours" episode failed in its first steps) and before the
+# retraction guard's fix (session 12: a SAC policy refined with retraction failed 5 of 6 LCCA
+# episodes). Since then 30 scripted refined lanes had no failures with retraction allowed, but the
+# learned-policy case is not re-measured, so it stays 0 (docs/experiments.md).
 NMPC_V_MIN_MM_S = 0.0
 # Scale of the NMPC's state weights Q in the experiments (NMPCConfig's Q times this). With the
 # default Q the reference term saturates the refinement from lambda ~0.05 on (intervention at 0.1

@@ -639,6 +639,7 @@ def main(argv=None):
         "command": "python experiments/bench_nmpc.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "load_average_at_start": list(os.getloadavg()),
         "jax": jax.__version__,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),  # endojax.compilation's defaults included
         "dtype": "float32",
         "horizon": base.horizon,
         "instances": int(args.instances),
@@ -725,7 +726,7 @@ def markdown(r) -> str:
     lines = [
         f"# NMPC refinement benchmark: {r['device']}",
         "",
-        f"jax {r['jax']}, {r['dtype']}, horizon H = {r['horizon']}, {r['instances']} random feasible instances "
+        f"jax {r['jax']} (XLA_FLAGS `{r.get('xla_flags', '')}`), {r['dtype']}, horizon H = {r['horizon']}, {r['instances']} random feasible instances "
         f"(seed {r['seed']}), centreline M = {r['path_points']} points. Command: `{r['command']}`. "
         f"1-minute load average at start / end: {r['load_average_at_start'][0]:.1f} / {r['load_average_at_end'][0]:.1f} "
         f"(other jobs on a shared machine inflate the times); whole run {r['wall_s']:.0f} s.",

@@ -1,0 +1,50 @@
+"""XLA:CPU flags that endojax sets by default, before JAX's CPU backend starts.
+
+``--xla_cpu_use_fusion_emitters=false``: XLA:CPU's MLIR fusion emitters (jaxlib 0.10's default)
+compile endojax's programs more slowly than the classic emitters, and run the NMPC's many small
+kernels more slowly, for the same results up to float rounding. Measured on the 2-core AMD EPYC
+(jaxlib 0.10.2, `benchmarks/raw/cpu_session13_2026-12-14/`): a 16-environment, 10-segment env scan
+compiled in 24.0 s instead of 29.3 s at the same speed; one fast NMPC solve took 1.56 ms instead of
+1.96 ms (median).
+
+XLA aborts the process on a flag it does not know, so the flag is added only for the jaxlib
+versions it was measured on (:data:`MEASURED_JAXLIB`), only where ``XLA_FLAGS`` does not name it
+already (the user's choice wins), and not at all with ``ENDOJAX_XLA_CPU_DEFAULTS=0``. XLA reads
+``XLA_FLAGS`` once, when the first backend starts: ``import endojax`` applies the defaults (it imports
+no JAX), so a process that ran a JAX computation before importing endojax keeps XLA's own.
+"""
+
+from __future__ import annotations
+
+import os
+from importlib import metadata
+
+# flag name -> value; each was measured on MEASURED_JAXLIB (see the module docstring).
+CPU_FLAGS = {"xla_cpu_use_fusion_emitters": "false"}
+MEASURED_JAXLIB = ("0.10.",)  # version prefixes
+OPT_OUT = "ENDOJAX_XLA_CPU_DEFAULTS"
+
+
+def _jaxlib_version() -> str | None:
+    try:
+        return metadata.version("jaxlib")
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def xla_flags_with_defaults(xla_flags: str, jaxlib_version: str | None, opt_out: str | None = None) -> str:
+    """``xla_flags`` (the ``XLA_FLAGS`` value) with :data:`CPU_FLAGS` appended where it does not set them,
+    for a measured jaxlib version and unless ``opt_out`` is "0"; else ``xla_flags`` unchanged."""
+    if opt_out == "0" or not jaxlib_version or not jaxlib_version.startswith(MEASURED_JAXLIB):
+        return xla_flags
+    named = {tok.lstrip("-").split("=")[0] for tok in xla_flags.split()}
+    extra = [f"--{k}={v}" for k, v in CPU_FLAGS.items() if k not in named]
+    return " ".join([xla_flags.strip()] + extra).strip()
+
+
+def apply_cpu_defaults() -> None:
+    """Set ``os.environ["XLA_FLAGS"]`` per :func:`xla_flags_with_defaults` (idempotent)."""
+    old = os.environ.get("XLA_FLAGS", "")
+    new = xla_flags_with_defaults(old, _jaxlib_version(), os.environ.get(OPT_OUT))
+    if new != old:
+        os.environ["XLA_FLAGS"] = new

@@ -1,0 +1,35 @@
+"""endojax's XLA:CPU flag defaults (endojax.compilation): added only where measured and not chosen by the user."""
+
+import os
+import subprocess
+import sys
+
+from endojax import compilation as C
+
+FLAG = "--xla_cpu_use_fusion_emitters=false"
+
+
+def test_defaults_are_added_for_a_measured_jaxlib_only():
+    assert C.xla_flags_with_defaults("", "0.10.2") == FLAG
+    assert C.xla_flags_with_defaults("--xla_force_host_platform_device_count=2", "0.10.0") == (
+        "--xla_force_host_platform_device_count=2 " + FLAG)
+    # unmeasured versions (XLA aborts on an unknown flag), a missing jaxlib, the opt-out: unchanged
+    for version in ("0.11.0", "0.9.2", "1.10.0", None):
+        assert C.xla_flags_with_defaults("--a=1", version) == "--a=1"
+    assert C.xla_flags_with_defaults("", "0.10.2", opt_out="0") == ""
+
+
+def test_the_users_choice_wins():
+    for mine in ("--xla_cpu_use_fusion_emitters=true", "--xla_cpu_use_fusion_emitters", "xla_cpu_use_fusion_emitters=1"):
+        assert C.xla_flags_with_defaults(mine, "0.10.2") == mine
+
+
+def test_import_sets_the_flags_before_jax_starts_and_jax_runs():
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", C.OPT_OUT)}
+    code = ("import os, endojax, jax, jax.numpy as jnp; "
+            "print(os.environ.get('XLA_FLAGS', '')); print(float(jax.jit(lambda x: x * 2)(jnp.float32(3))))")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    flags, value = out.stdout.split("\n")[:2]
+    assert flags == C.xla_flags_with_defaults("", C._jaxlib_version())
+    assert value == "6.0"
