@@ -68,15 +68,17 @@ PRESETS: dict[str, RunPreset] = {
     # One update per env step: the physics, not the updates, is the CPU's cost here (the same wall clock as
     # 1/4), and at 1/4 the final success was a coin toss over seeds (0/8 for 3 of 4 runs; 1/8 and 7/8 at 1.0:
     # benchmarks/raw/train_cpu_preset_seeds_lr_cpu_2026-12-13.txt).
+    # The grid SDF (0.5 mm): on the CPU the analytic one is most of the step; 2.7x faster training here
+    # (109-111 s against 293 s, 3 seeds: 7/8, 8/8, 8/8; docs/training.md).
     "cpu": RunPreset(
         make_env=lambda **kw: _arch_env(**{"targets": ("lsa",), "max_steps": 60, "n_body": 6, "n_tip": 4,
-                                           **RANDOMISATION, **kw}),
+                                           "sdf": "grid", **RANDOMISATION, **kw}),
         config=train_preset("cpu-toy", num_envs=8, unroll_length=8, episode_length=60,
                             replay_capacity_episodes=200, learning_starts_env_steps=512,
                             random_actions_env_steps=512, total_env_steps=4_096, unrolls_per_chunk=8,
                             eval_every_chunks=4, eval_episodes=8, checkpoint_every_chunks=4,
                             update_to_data=1.0),
-        env_name="NavigationEnv(default arch, LSA, 10-segment wire)",
+        env_name="NavigationEnv(default arch, LSA, 10-segment wire, grid SDF)",
         description="guidewire to the left subclavian on the default arch; a few minutes on 2 CPU cores",
     ),
     # Measured on an H200 before the randomisation below: 100% deterministic success from 1.2M env
