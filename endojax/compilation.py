@@ -5,7 +5,7 @@ compile endojax's programs more slowly than the classic emitters, and run the NM
 kernels more slowly, for the same results up to float rounding. Measured on the 2-core AMD EPYC
 (jaxlib 0.10.2, `benchmarks/raw/cpu_session13_2026-12-14/`): a 16-environment, 10-segment env scan
 compiled in 24.0 s instead of 29.3 s at the same speed; one fast NMPC solve took 1.56 ms instead of
-1.96 ms (median).
+1.93 ms (median, `experiments/bench_nmpc.py`).
 
 XLA aborts the process on a flag it does not know, so the flag is added only for the jaxlib
 versions it was measured on (:data:`MEASURED_JAXLIB`), only where ``XLA_FLAGS`` does not name it
