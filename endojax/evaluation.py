@@ -376,8 +376,9 @@ def train_with_budget(env, config, run_dir: str | Path, *, budget_s: Optional[fl
                       env_name: Optional[str] = None, progress: bool = False, trainer_eval: bool = True) -> dict:
     """Train into `run_dir`, resuming from its latest checkpoint, for at most `budget_s` s in this call.
 
-    Stops at `config.total_env_steps` or once this call's wall clock (compile included) passes
-    `budget_s` (checked after each chunk; the final evaluation and checkpoint come after).
+    Stops at `config.total_env_steps` or before a chunk that, taking as long as the last one, would
+    end past `budget_s` of this call's wall clock (compile included; checked after each chunk,
+    `agents.train.time_box_allows_next_chunk`); the final evaluation and checkpoint come after.
     trainer_eval=True runs `endojax.agents.train.train` (metrics.jsonl, TensorBoard, its own
     evaluation and summary.json); False runs only the trainer's jitted chunks and its checkpoints
     (same format, `--resume`-compatible), which saves compiling the trainer's two evaluation
@@ -435,6 +436,7 @@ def _run_chunks(chunk, state, folders: list, env_infos: list, config, offset: fl
     """
     from endojax.agents import checkpoint as ckpt
     from endojax.agents.seeds import unstack
+    from endojax.agents.train import time_box_allows_next_chunk
 
     member = unstack if stacked else (lambda tree, i: tree)
     for f in folders:
@@ -463,7 +465,7 @@ def _run_chunks(chunk, state, folders: list, env_infos: list, config, offset: fl
                 log.write(json.dumps(_chunk_log(member(m, i), dt, wall)) + "\n")
                 log.flush()
             n_chunks += 1
-            if budget_s is not None and time.perf_counter() - t0 >= budget_s:
+            if not time_box_allows_next_chunk(time.perf_counter() - t0, dt, budget_s):
                 break
             if every and n_chunks % every == 0 and steps(state) < total:
                 save(state)

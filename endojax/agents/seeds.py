@@ -51,6 +51,7 @@ from endojax.agents.train import (
     hardware_description,
     make_train,
     summarize_episodes,
+    time_box_allows_next_chunk,
 )
 
 # Final-evaluation quantities aggregated over the seeds in run_dir/summary.json.
@@ -324,7 +325,7 @@ def train_seeds(
             bar.update(recs[0]["env_steps"] - bar.n)
             if config.checkpoint_every_chunks > 0 and chunk_index % config.checkpoint_every_chunks == 0:
                 save(state, wall)
-            if max_wall_clock_s is not None and wall >= max_wall_clock_s:
+            if not time_box_allows_next_chunk(wall, dt, max_wall_clock_s):
                 break
     finally:
         bar.close()

@@ -932,6 +932,18 @@ def summarize_episodes(per_episode: dict) -> dict:
     return out
 
 
+def time_box_allows_next_chunk(wall_s: float, last_chunk_s: float, limit_s: Optional[float]) -> bool:
+    """Whether another chunk, expected to take as long as the last one, ends within `limit_s`.
+
+    A run's time box is meant to leave time for its final checkpoint (and, in a shell timeout, for
+    nothing to be killed half-written): checking only `wall_s >= limit_s` after a chunk let one more
+    chunk start just before the limit and overrun it by nearly a chunk (an H100 per-target run with
+    80 s chunks: 504 s against a 450 s box; the timeout then killed its final checkpoints).
+    `limit_s=None`: no time box. All in seconds.
+    """
+    return limit_s is None or wall_s + last_chunk_s < limit_s
+
+
 def _chunk_record(m: dict, chunk_wall_s: float, steps_per_chunk: int) -> dict:
     n = max(float(m["episodes"]), 1.0)
     rec = {
@@ -1021,8 +1033,9 @@ def train(
     `summary.json` (the final deterministic evaluation against a uniform-random policy
     on the same seeds). `resume=True` continues from the latest checkpoint in `run_dir`.
     `trainer`: a `make_train(env, config)` result to reuse (saves compiling again).
-    `max_wall_clock_s`: also stop (after the current chunk) once the run's wall clock,
-    compilation included and summed over resumptions, passes this many seconds.
+    `max_wall_clock_s`: also stop (after the current chunk) once the next chunk, expected to take as
+    long as the last, would end past this many seconds of the run's wall clock (compilation
+    included, summed over resumptions; `time_box_allows_next_chunk`).
 
     In a job of several processes (`endojax.agents.distributed.initialize_distributed`)
     every process runs this function; only process 0 writes into `run_dir`. Checkpoints
@@ -1121,7 +1134,7 @@ def train(
             bar.update(rec["env_steps"] - bar.n)
             if config.checkpoint_every_chunks > 0 and chunk_index % config.checkpoint_every_chunks == 0:
                 save(state, wall)
-            if max_wall_clock_s is not None and wall >= max_wall_clock_s:
+            if not time_box_allows_next_chunk(wall, dt, max_wall_clock_s):
                 break
     finally:
         bar.close()

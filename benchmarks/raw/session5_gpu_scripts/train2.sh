@@ -7,6 +7,11 @@
 # Run from the repository root with a 'git archive HEAD endojax experiments assets pyproject.toml benchmarks/nmpc_ipopt_reference.json' copy in gpu_src/ and carry [.whl].
 # Issue 6 full runs, call A/B: train (or resume) SAC, then DDPG (BUDGET and TMO per algorithm; e.g. BUDGET=230 TMO=270),
 # or one of them per call: ALGOS=sac / ALGOS=ddpg; per-algorithm boxes BUDGET_sac=300 TMO_sac=330 BUDGET_ddpg=200 TMO_ddpg=230.
+# Session 14 on an H100 (PERT=1 BUDGET_sac=450 TMO_sac=545 ALGOS=sac STEPS=3000000): 655,360 env steps per target
+# in 504 s (chunks of 131,072 steps, 80.7 s), then the timeout killed the budget-end checkpoints (only BCT's was
+# written: ~40 s per policy with the replay). The time box now stops before a chunk that would end past BUDGET
+# (agents.train.time_box_allows_next_chunk), and C below is 150 s with PERT=1: e.g. BUDGET_sac=430 TMO_sac=575
+# stops after the chunk ending at ~423 s; keep TMO + ~60 s (exports, install) under the call's 600 s.
 # PERT=1: one policy per target (--per-target: the three trained together as one vmapped program, runs/.../<algo>/<target>/).
 set -u
 PT=$([ "${PERT:-0}" = 1 ] && echo --per-target || echo)
@@ -24,8 +29,8 @@ nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/r/gpu.txt
 for a in ${ALGOS:-sac ddpg}; do
   # per-algorithm time box: BUDGET_sac / BUDGET_ddpg (TMO_sac / TMO_ddpg), else BUDGET (TMO)
   B=$(eval echo \${BUDGET_$a:-${BUDGET:-450}}); T=$(eval echo \${TMO_$a:-${TMO:-540}})
-  # the budget-end checkpoint with the replay takes ~18 s per policy (3 policies with PERT=1)
-  C=$([ -n "$PT" ] && echo 90 || echo 30)
+  # the budget-end checkpoint with the replay takes ~18-40 s per policy (3 policies with PERT=1)
+  C=$([ -n "$PT" ] && echo 150 || echo 30)
   [ "$T" -lt $((B + C)) ] && { echo "TMO_$a $T < BUDGET + $C s (the budget-end checkpoint): using $((B + C))"; T=$((B + C)); }
   ( /usr/bin/time -v timeout $T python3 experiments/compare_anatomies.py --train-only --algo $a $PT --budget-s $B --total-env-steps ${STEPS:-2000000} \
       --run-root $ROOT/runs/experiments/full --out $OUT/r/train_$a > $OUT/r/train_$a.log 2>&1 ) &
