@@ -646,8 +646,10 @@ def _presets() -> dict:
                            update_to_data=1 / 8),
         # The NMPC dominates the CPU rollout time (~10 ms a solve): a short horizon and few iterations.
         episodes=3, rollouts=6, block=16, lambdas=(0.0, 0.1, 0.5, 1.0), lambda_selected=0.1,
+        # The starts as before "alternate" joined the default (1.25x the solves for the cold-solve quality
+        # that these rollouts, warm-started after their first step, do not need).
         nmpc_kw=_experiment_nmpc_kw(horizon=8, outer_iterations=2, inner_iterations=10, homotopy_rounds=1,
-                                    homotopy_iterations=10),
+                                    homotopy_iterations=10, starts=("reference", "still", "retract")),
         held_out_arches=2, trainer_eval=False, budget_s=None,
     )
     full = ExperimentPreset(
@@ -698,6 +700,25 @@ def held_out_bank(preset: ExperimentPreset):
     return make_bank(configs), configs
 
 
+def experiment_nmpc_config(env, preset: ExperimentPreset, overrides=()) -> nmpc.NMPCConfig:
+    """The experiments' NMPC (`nmpc_config_for_env` with the preset's `nmpc_kw`), then `overrides`:
+    "KEY=VALUE" strings (`--nmpc` on the command line; values as Python literals, else strings)."""
+    import ast
+
+    fields = {f.name for f in dataclasses.fields(nmpc.NMPCConfig)}
+    kw = dict(preset.nmpc_kw)
+    for item in overrides or ():
+        key, sep, value = item.partition("=")
+        if not sep or key not in fields:
+            raise ValueError(f"--nmpc {item!r}: need KEY=VALUE with KEY an NMPCConfig field "
+                             f"({', '.join(sorted(fields))})")
+        try:
+            kw[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            kw[key] = value
+    return nmpc_config_for_env(env, **kw)
+
+
 def add_common_args(ap) -> None:
     """CLI arguments every experiment script takes."""
     ap.add_argument("--quick", action="store_true", help="tiny CPU-sized run (CI, a few minutes)")
@@ -717,6 +738,9 @@ def add_common_args(ap) -> None:
     ap.add_argument("--block", type=int, default=None,
                     help="lanes per compiled rollout call (default: preset, full 600; smaller on a CPU)")
     ap.add_argument("--no-cache", action="store_true", help="no persistent compilation cache (.jax_cache)")
+    ap.add_argument("--nmpc", action="append", default=[], metavar="KEY=VALUE",
+                    help="override an NMPCConfig field of the refinement (repeatable), e.g. --nmpc tip_heading=lumen "
+                         "--nmpc horizon=5")
     ap.add_argument("--per-target", action="store_true",
                     help="one policy per target and algorithm (trained together, one vmapped program; "
                          "<run-root>/<algo>/<target>/) instead of one policy for the three targets")

@@ -62,7 +62,7 @@ def main(argv=None):
     # (sampled: every row draws the same policy noise, fold_in(reset key, 1), so rows differ by lambda alone)
     lanes = E.concat_lanes(*[E.make_lanes(keys, stochastic=args.sampled, refine_on=on, lambda_mpc=lam)
                              for _, on, lam in rows])
-    ncfg = E.nmpc_config_for_env(env, **dict(preset.nmpc_kw))
+    ncfg = E.experiment_nmpc_config(env, preset, args.nmpc)
     ev = E.make_evaluator(env, pol.spec, ncfg, block=preset.block, record=True)
     res = ev.run(pol.params, lanes)
     table = []

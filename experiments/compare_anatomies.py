@@ -80,7 +80,7 @@ def main(argv=None):
     out = E.results_dir(args.out, EXPERIMENT)
     n_ep = args.episodes or preset.episodes
     lam = preset.lambda_selected if args.lam is None else args.lam
-    ncfg = E.nmpc_config_for_env(env, **dict(preset.nmpc_kw))
+    ncfg = E.experiment_nmpc_config(env, preset, args.nmpc)
     keys = {t: E.keys_for_target(env, t, n_ep, args.seed) for t in E.TARGETS}
 
     evaluators = []

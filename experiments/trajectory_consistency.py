@@ -71,7 +71,7 @@ def main(argv=None):
     pkeys = np.asarray(jax.random.split(jax.random.PRNGKey(args.seed + 1), n))
     lanes = E.concat_lanes(E.make_lanes(reset, pkeys, stochastic=True, refine_on=False),
                            E.make_lanes(reset, pkeys, stochastic=True, refine_on=True, lambda_mpc=lam))
-    ncfg = E.nmpc_config_for_env(env, **dict(preset.nmpc_kw))
+    ncfg = E.experiment_nmpc_config(env, preset, args.nmpc)
     ev = E.make_evaluator(env, pol.spec, ncfg, block=preset.block, record=True)
     res = ev.run(pol.params, lanes)
     methods = {}

@@ -106,6 +106,19 @@ def test_reference_follows_a_turning_path_continuously():
     np.testing.assert_allclose(np.hypot(ref[:, 0], ref[:, 1] - 10.0), 10.0, atol=0.05)
 
 
+def test_lumen_aligned_state_takes_the_centreline_heading_at_the_tip():
+    straight = jnp.stack([jnp.linspace(0.0, 100.0, 11), jnp.zeros(11)], -1)
+    x = jnp.array([20.0, 10.9, 3.0, 4.0, 1.33])  # pointing 76 degrees off the axis, moving up and along
+    np.testing.assert_allclose(K.lumen_aligned_state(x, straight), [20.0, 10.9, 3.0, 0.0, 0.0], atol=1e-6)
+    # The path run the other way: heading pi (the branch within pi of 1.33), same velocity component.
+    np.testing.assert_allclose(K.lumen_aligned_state(x, straight[::-1]), [20.0, 10.9, 3.0, 0.0, np.pi], atol=1e-6)
+    # An L-shaped path: the tip nearest the second leg takes that leg's heading (+y), and its
+    # velocity's component along it; a heading near 2 pi stays on that branch.
+    ell = jnp.array([[0.0, 0.0], [50.0, 0.0], [50.0, 50.0]])
+    np.testing.assert_allclose(K.lumen_aligned_state(jnp.array([52.0, 30.0, 3.0, 4.0, 2 * np.pi]), ell),
+                               [52.0, 30.0, 0.0, 4.0, 2 * np.pi + np.pi / 2], atol=1e-6)
+
+
 def test_jit_vmap_of_reference_and_distance():
     paths = jnp.stack([jnp.stack([jnp.linspace(0, 20, 5) + i, jnp.zeros(5)], -1) for i in range(3)])
     x0 = jnp.zeros((3, 5))

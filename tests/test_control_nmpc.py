@@ -1,6 +1,7 @@
 """NMPC solver and the refined (decoupled) policy: optimality, constraints, warm start, lambda = 0,
 gradients against finite differences, and jit / vmap in a closed loop."""
 
+import dataclasses
 import functools
 
 import jax
@@ -86,6 +87,8 @@ def test_config_validation_names_the_field():
         nmpc.default_config(lambda_mpc=1.5)
     with pytest.raises(ValueError, match="starts"):
         nmpc.default_config(starts=("nowhere",))
+    with pytest.raises(ValueError, match="tip_heading"):
+        nmpc.default_config(tip_heading="knee")
     with pytest.raises(ValueError, match=r"x_ref \(11, 5\)"):
         nmpc.solve(SMALL, jnp.zeros(5), jnp.zeros(2), jnp.zeros((21, 5)), jnp.zeros((4, 2)))
 
@@ -421,6 +424,29 @@ def test_refined_action_depends_on_lambda_near_the_tube_boundary(offset_mm):
     assert float(jnp.max(jnp.abs(u1 - u2))) > 5e-3
     assert float(jnp.max(jnp.abs(p1 - p2))) > 1e-1
     assert float(cost(p2, x0, u_rl, xr, 1.0)) < float(cost(p1, x0, u_rl, xr, 1.0))
+
+
+def test_lumen_heading_stops_the_tube_braking_a_j_tip():
+    """A J-tip near the tube's edge pointing away from the axis (as at the env's reset) with a full insertion
+    intent, lambda 0: with its own heading the model predicts it leaving the tube, so the NMPC brakes; with
+    the centreline's heading (tip_heading="lumen") insertion keeps it at its distance and the intent passes."""
+    path = jnp.stack([jnp.linspace(0.0, 120.0, 41), jnp.zeros(41)], -1)
+    x0 = jnp.asarray([20.0, 10.9, 0.0, 0.0, 1.33])
+    u_rl = jnp.asarray([30.0, 0.0])
+
+    def run(cfg):
+        w = nmpc.cost_weights(cfg, jnp.float64)._replace(lambda_mpc=jnp.float64(0.0))
+        act = jax.jit(refine(lambda obs, c: (u_rl, c), cfg, w))
+        u, _, info = act(jnp.zeros(1), init_carry((), cfg, (), jnp.float64), x0, path)
+        return np.asarray(u), info
+
+    u_tip, info_tip = run(NEAR_WALL)
+    u_lumen, info_lumen = run(dataclasses.replace(NEAR_WALL, tip_heading="lumen"))
+    assert u_tip[0] < 0.5 * 30.0  # braked
+    assert u_lumen[0] > 0.95 * 30.0  # the intent, nearly unchanged
+    # The lumen plan runs along the axis, inside the tube.
+    d = np.asarray(K.distance_to_polyline(info_lumen.plan_xy, path))
+    assert d.max() <= NEAR_WALL.d_max_mm * (1 + 1e-3) and float(info_lumen.plan_xy[-1, 0]) > 40.0
 
 
 def test_heading_gain_minus_one_solves_the_mirror_image():

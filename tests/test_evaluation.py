@@ -152,6 +152,29 @@ def test_command_line_overrides_reach_the_preset_and_the_trainer(monkeypatch, tm
     assert seen["config"].total_env_steps == preset.train.total_env_steps != 96
 
 
+def test_nmpc_overrides_from_the_command_line():
+    """--nmpc KEY=VALUE changes the experiments' NMPC on top of the preset's settings; unknown keys fail."""
+    import argparse
+
+    class FakeEnv:
+        action_limits = np.array([35.0, 3.14], np.float32)
+        config = type("C", (), {"control_dt_s": 0.125})()
+
+    ap = argparse.ArgumentParser()
+    E.add_common_args(ap)
+    preset = E.experiment_preset(True)
+    base = E.experiment_nmpc_config(FakeEnv(), preset)
+    assert base.tip_heading == "tip" and base.d_max_mm == E.D_MAX_MM and base.dt_s == 0.125
+    args = ap.parse_args(["--quick", "--nmpc", "tip_heading=lumen", "--nmpc", "horizon=5"])
+    cfg = E.experiment_nmpc_config(FakeEnv(), preset, args.nmpc)
+    assert (cfg.tip_heading, cfg.horizon) == ("lumen", 5)
+    assert (cfg.d_max_mm, cfg.q_position_per_mm2) == (base.d_max_mm, base.q_position_per_mm2)  # the rest as before
+    with pytest.raises(ValueError, match="NMPCConfig field"):
+        E.experiment_nmpc_config(FakeEnv(), preset, ["horizn=5"])
+    with pytest.raises(ValueError, match="tip_heading"):
+        E.experiment_nmpc_config(FakeEnv(), preset, ["tip_heading=knee"])
+
+
 def test_experiments_state_weight_scale_spreads_the_refinement_authority():
     """With NMPCConfig's Q the reference saturates the refinement from small lambda on; the experiments'
     Q x NMPC_STATE_WEIGHT_SCALE leaves lambda = 0.1 mostly to the intent and lets the authority grow with

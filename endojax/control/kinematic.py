@@ -407,6 +407,28 @@ def _wrap(angle: jax.Array) -> jax.Array:
     return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
 
 
+def lumen_aligned_state(x: jax.Array, path_xy: jax.Array) -> jax.Array:
+    """The tip state as the lumen would move it: heading along the centreline, not the tip's pointing.
+
+    Position unchanged; heading = the tangent of ``path_xy`` at the point nearest to the tip (on the
+    branch of angles within pi of the tip's heading); velocity = its component along that tangent. A
+    J-tip points far off the vessel axis (about 90 degrees at the env's reset) while insertion moves
+    it along the lumen, so the model fed the pointing predicts the tip leaving the tube and the
+    NMPC brakes (docs/experiments.md, "lumen heading").
+
+    Args:
+      x: (5,) tip state [x_mm, y_mm, vx_mm_s, vy_mm_s, theta_rad].
+      path_xy: (M, 2) centreline polyline in mm.
+
+    Returns:
+      (5,) state.
+    """
+    _, tangent = point_at_arclength(path_xy, closest_arclength(x[:2], path_xy))
+    along = jnp.dot(x[2:4], tangent) * tangent
+    theta = x[4] + _wrap(jnp.arctan2(tangent[1], tangent[0]) - x[4])
+    return jnp.concatenate([x[:2], along, theta[None]])
+
+
 def reference_trajectory(
     x0: jax.Array, path_xy: jax.Array, horizon: int, dt_s: float, v_ref_mm_s: float
 ) -> jax.Array:

@@ -32,7 +32,8 @@ Solver (fixed work, so it jits, vmaps and differentiates; ``method="newton"``, t
 * eps homotopy (``homotopy_rounds``): the first rounds use a control set whose pinch at v = 0 is
   opened (see :func:`_homotopy_eps`), so v_k can change sign; the later rounds use the true set;
 * multi-start (``starts``): from the intent (or the warm start), the centreline-following controls,
-  u = 0 and a retracting intent at once (vmapped; a single start is not vmapped). Each start keeps
+  u = 0, a retracting intent and the intent with v alternating in sign (turning on the spot) at once
+  (vmapped; a single start is not vmapped). Each start keeps
   the feasible iterate of lowest cost it has seen; among the starts' final points, those iterates,
   braking (u = 0) and the final points scaled back towards braking (t u, ``fallback_scales``) the
   feasible one (d_C to 1e-3 d_max) of lowest cost is kept. The problem is non-convex (heading, the
@@ -43,7 +44,7 @@ Solver (fixed work, so it jits, vmaps and differentiates; ``method="newton"``, t
   the braking tube max(d_max, d_C of braking) instead (see :func:`solve`);
 * warm start: :func:`shift` drops the executed u_0 and shifts controls and multipliers.
 
-Two named settings (:func:`named_config`): ``NMPCConfig.accurate()`` (the default: 4 starts x 64
+Two named settings (:func:`named_config`): ``NMPCConfig.accurate()`` (the default: 5 starts x 64
 iterations, for cold solves) and ``NMPCConfig.fast()`` (1 start x 15 iterations, for consecutive
 warm-started solves along a rollout). The code is written for few XLA ops (see the projected
 Newton section below): on CPU a solve of this size costs about a kernel launch per op.
@@ -109,7 +110,9 @@ class NMPCConfig:
     multiplier_max: float = 1.0e4
     step_scale: float = 4.0  # largest step factor (1 = the Gauss-Newton Gershgorin step)
     step_growth: float = 1.25  # step factor growth after an accepted step
-    starts: tuple = ("reference", "still", "retract")  # extra starts besides the intent / warm start
+    # Extra starts besides the intent / warm start. "alternate" (session 14): the cold p95 gap to IPOPT on the
+    # 2-core AMD EPYC went from 7.1e-2 to 3.3e-2 (94.5% -> 95.0% of instances within 5%), ~1.3x the time.
+    starts: tuple = ("reference", "still", "retract", "alternate")
     homotopy_rounds: int = 3
     homotopy_iterations: int = 0  # iterations in each opened round (0: inner_iterations, one scan)
     scan_unroll: int = 1
@@ -123,6 +126,9 @@ class NMPCConfig:
     damping: float = 1e-4  # Levenberg term on the Gauss-Newton diagonal (relative)
     keep_starts: int = 0  # > 0: only this many starts (the best) continue after the homotopy rounds
     linear_solve: str = "cholesky"  # Newton system: "cholesky" or "lu" (jnp.linalg.solve)
+    # The model's start state in `refine`: "tip" (the tip state as given: the method) or "lumen" (heading and
+    # velocity along the centreline at the tip, kinematic.lumen_aligned_state); `solve` takes x0 as given.
+    tip_heading: str = "tip"
 
     def __post_init__(self):
         def bad(field, value, need):
@@ -171,6 +177,8 @@ class NMPCConfig:
         for name in self.starts:
             if name not in START_NAMES:
                 bad("starts", self.starts, f"unknown start {name!r}; choose from {START_NAMES}")
+        if self.tip_heading not in ("tip", "lumen"):
+            bad("tip_heading", self.tip_heading, "choose 'tip' or 'lumen'")
         if self.method not in ("newton", "fista"):
             bad("method", self.method, "choose 'newton' or 'fista'")
         if not all(0.0 < t < 1.0 for t in self.fallback_scales):
@@ -185,7 +193,7 @@ class NMPCConfig:
 
     @classmethod
     def accurate(cls, **overrides) -> "NMPCConfig":
-        """The default solver settings: cold solves at the IPOPT comparison's quality (4 starts x 64
+        """The default solver settings: cold solves at the IPOPT comparison's quality (5 starts x 64
         iterations; see docs/nmpc.md for the measured quality and time)."""
         return cls(**overrides)
 
@@ -356,13 +364,14 @@ def reference_controls(config: NMPCConfig, x0: jax.Array, x_ref: jax.Array, head
     return jnp.stack([speed, omega], axis=-1)
 
 
-START_NAMES = ("reference", "still", "retract")
+START_NAMES = ("reference", "still", "retract", "alternate")
 
 
 def _extra_start(config: NMPCConfig, name: str, x0, u_rl, x_ref, heading_gain=1.0) -> jax.Array:
     """(H, 2) an extra initial guess: "reference" (centreline-following controls, see
     :func:`reference_controls`), "still" (u = 0: either sign of v is one step away), or
-    "retract" (the intent with v reversed on the first half of the horizon)."""
+    "retract" (the intent with v reversed on the first half of the horizon) or "alternate" (the intent
+    with v reversed on every other step: turning on the spot, where the tube allows no net travel)."""
     h = config.horizon
     if name == "reference":
         return reference_controls(config, x0, x_ref, heading_gain)
@@ -372,6 +381,9 @@ def _extra_start(config: NMPCConfig, name: str, x0, u_rl, x_ref, heading_gain=1.
         u = jnp.broadcast_to(u_rl, (h, 2))
         sign = jnp.where(jnp.arange(h) < h // 2, -1.0, 1.0).astype(x0.dtype)
         return u.at[:, 0].multiply(sign)
+    if name == "alternate":
+        u = jnp.broadcast_to(u_rl, (h, 2))
+        return u.at[:, 0].multiply(jnp.where(jnp.arange(h) % 2 == 0, 1.0, -1.0).astype(x0.dtype))
     raise ValueError(f"NMPCConfig.starts: unknown start {name!r}; choose from {START_NAMES}")
 
 

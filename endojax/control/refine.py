@@ -81,7 +81,8 @@ def refine(
 
     Args:
       act: ``act(obs, carry) -> (u_RL, carry)`` with ``u_RL`` of shape (..., 2) in mm/s, rad/s.
-      config: NMPC settings (lambda_mpc, horizon, limits, iterations); default
+      config: NMPC settings (lambda_mpc, horizon, limits, iterations, and ``tip_heading``: "lumen"
+        gives the model the centreline's heading at the tip instead of the tip's own); default
         :func:`~endojax.control.nmpc.default_config` (the accurate settings). Along a rollout, where
         every solve after the first is warm-started, ``NMPCConfig.fast()`` is about 14x cheaper
         (docs/nmpc.md has both measured against IPOPT).
@@ -99,6 +100,8 @@ def refine(
     h = config.horizon
 
     def solve_one(x0, u_rl, path, warm, gain):
+        if config.tip_heading == "lumen":
+            x0 = kinematic.lumen_aligned_state(x0, path)
         x_ref = kinematic.reference_trajectory(x0, path, h, config.dt_s, config.v_ref_mm_s)
         return nmpc.solve(config, x0, u_rl, x_ref, path, warm, weights, gain)
 
