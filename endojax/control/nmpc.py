@@ -650,19 +650,23 @@ def _g_of_d2(d2, dm):
     return (jnp.sqrt(d2 + delta2) - jnp.sqrt(dm * dm + delta2)) / dm
 
 
-def _al_many(config, k: _Consts, d: _Data, u, mu, rho):
-    """AL values (C,), d_C residuals g (C, H - 1) and costs J (C,) of candidates u (C, H, 2)."""
+def _al_many(config, k: _Consts, d: _Data, u, mu, rho, with_rollouts=False):
+    """AL values (C,), d_C residuals g (C, H - 1) and costs J (C,) of candidates u (C, H, 2); with
+    ``with_rollouts`` also the rollouts (:func:`_rollout_many`: five (C, H + 1) arrays)."""
     comps = _rollout_many(k, d.x0, u[..., 0], u[..., 1], d.gain)
     j = jnp.sum(d.rw * (u - d.u_rl) ** 2, axis=(1, 2))
     for i in range(5):
         j = j + jnp.sum(d.sw[:, i] * (comps[i][:, 1:] - d.x_ref[1:, i]) ** 2, axis=1)
     g = _g_of_d2(_min_sq_distance(comps[0][:, 2:], comps[1][:, 2:], d.seg), d.dm)
     al = j + jnp.sum((jnp.maximum(mu + rho * g, 0.0) ** 2 - mu * mu) / (2.0 * rho), axis=1)
-    return al, g, j
+    return (al, g, j, comps) if with_rollouts else (al, g, j)
 
 
-def _gauss_newton(config, mats, d: _Data, u, mu, rho):
+def _gauss_newton(config, mats, d: _Data, u, mu, rho, rollout=None):
     """Gauss-Newton model of the AL function at u (H, 2): (grad (2H,), hess (2H, 2H), metric (H, 2)).
+
+    ``rollout``: the five (H + 1,) state arrays at u if known (the kept line-search candidate's; saves
+    recomputing them), else computed here.
 
     Controls are flattened as [v_0, omega_0, v_1, ...]. With c_j = v_j cos(theta_j), s_j = v_j
     sin(theta_j), a position or velocity row block M of the rollout has Jacobians
@@ -680,7 +684,7 @@ def _gauss_newton(config, mats, d: _Data, u, mu, rho):
     dtype = u.dtype
     k = _consts(h, config.dt_s, config.smoothing)
     v, w = u[:, 0], u[:, 1]
-    comps = [a[0] for a in _rollout_many(k, d.x0, v[None], w[None], d.gain)]
+    comps = [a[0] for a in _rollout_many(k, d.x0, v[None], w[None], d.gain)] if rollout is None else list(rollout)
     cos, sin = jnp.cos(comps[4][:-1]), jnp.sin(comps[4][:-1])
     c, s = v * cos, v * sin
     pos, vel = jnp.asarray(k.pos1, dtype), jnp.asarray(k.vel1, dtype)
@@ -768,23 +772,25 @@ def _active_projector(config, u, eps, lo, hi):
     return jnp.stack([jnp.stack([p_vv, p_vw], -1), jnp.stack([p_vw, p_ww], -1)], -2)
 
 
-def _newton_step(config, k: _Consts, d: _Data, u, mu, rho, eps, lo, hi, g_limit=None):
+def _newton_step(config, k: _Consts, d: _Data, u, mu, rho, eps, lo, hi, g_limit=None, rollout=None):
     """One projected Gauss-Newton iteration (see :func:`_run_newton`).
 
     ``g_limit`` (H - 1,): the polish of :func:`solve`; the candidates with some g_k above it (other
     than the current point) are rejected and the kept one is the candidate of lowest cost J among
     the rest (monotone feasible descent from a feasible point).
 
-    Returns (u_next, g_next (H - 1,) d_C residuals and j_next () cost at u_next, stat ()): ``stat`` is
-    the D-norm of the projected-gradient (Cauchy) step at u, 0 at a stationary point of the AL
-    subproblem.
+    ``rollout``: u's five (H + 1,) state arrays if known (see :func:`_gauss_newton`).
+
+    Returns (u_next, g_next (H - 1,) d_C residuals and j_next () cost at u_next, stat (), rollout_next):
+    ``stat`` is the D-norm of the projected-gradient (Cauchy) step at u, 0 at a stationary point of the
+    AL subproblem; ``rollout_next`` u_next's five (H + 1,) state arrays.
     """
     dtype = u.dtype
     h = config.horizon
     kappa = config.kappa_max_rad_mm
     ts = jnp.asarray(config.line_search, dtype)
     gs = jnp.asarray(config.gradient_steps, dtype)
-    grad, hess, metric = _gauss_newton(config, None, d, u, mu, rho)
+    grad, hess, metric = _gauss_newton(config, None, d, u, mu, rho, rollout)
     g2 = grad.reshape(h, 2)
     u_c = project_fused(u - g2 / metric, lo, hi, kappa, eps, metric)
     s_c = (u_c - u).reshape(-1)
@@ -812,7 +818,7 @@ def _newton_step(config, k: _Consts, d: _Data, u, mu, rho, eps, lo, hi, g_limit=
             raw += [u[None] + ts[:, None, None] * (m * step)[None], u[None] - gs[:, None, None] * (m * g2 / metric)[None]]
     raw = jnp.concatenate(raw, axis=0)
     cands = jnp.concatenate([u[None], u_c[None], project_fused(raw, lo, hi, kappa, eps, metric[None])], axis=0)
-    vals, gvals, jvals = _al_many(config, k, d, cands, mu, rho)
+    vals, gvals, jvals, rolls = _al_many(config, k, d, cands, mu, rho, with_rollouts=True)
     if g_limit is not None:
         ok = jnp.all(gvals <= g_limit, axis=1) | (jnp.arange(cands.shape[0]) == 0)
         vals = jnp.where(ok, jvals, jnp.inf)
@@ -821,7 +827,8 @@ def _newton_step(config, k: _Consts, d: _Data, u, mu, rho, eps, lo, hi, g_limit=
     u_next = jnp.sum(jnp.where(best[:, None, None], cands, 0.0), axis=0)
     g_next = jnp.sum(jnp.where(best[:, None], gvals, 0.0), axis=0)
     j_next = jnp.sum(jnp.where(best, jvals, 0.0))
-    return u_next, g_next, j_next, stat
+    roll_next = tuple(jnp.sum(jnp.where(best[:, None], r, 0.0), axis=0) for r in rolls)
+    return u_next, g_next, j_next, stat, roll_next
 
 
 def _schedule(config: NMPCConfig):
@@ -879,28 +886,35 @@ def _run_newton(config, k: _Consts, d: _Data, u, mu, lo, hi, phase="all", carry=
         ok = (jnp.max(g) <= g_ok) & (eps == config.eps_mm_s) & (j < j_keep)
         return jnp.where(ok, u, u_keep), jnp.where(ok, j, j_keep)
 
+    def rollout_at(u):
+        return tuple(a[0] for a in _rollout_many(k, d.x0, u[None, :, 0], u[None, :, 1], d.gain))
+
     def body(carry, xs, opened):
-        u, mu, rho, _, u_keep, j_keep = carry
+        # The carry holds u's rollout (the kept candidate's, from the line search): the next model
+        # reuses it instead of rolling u out again (~10% fewer kernels per iteration on CPU).
+        u, mu, rho, _, u_keep, j_keep, roll = carry
         eps, end = xs
         if opened:
             u = project_fused(u, lo, hi, kappa, eps, d.r)
-        u, g, j, stat = _newton_step(config, k, d, u, mu, rho, eps, lo, hi)
+            roll = None  # u moved: the model rolls it out
+        u, g, j, stat, roll = _newton_step(config, k, d, u, mu, rho, eps, lo, hi, rollout=roll)
         u_keep, j_keep = keep(u, g, j, u_keep, j_keep, eps)
         mu_up = jnp.clip(mu + rho * g, 0.0, config.multiplier_max)
         # Stiffen only the constraints still violated (by more than 1e-4 in g units, ~1e-4 d_max).
         rho_up = jnp.where(g > 1e-4, jnp.minimum(rho * config.rho_growth, config.rho_max), rho)
-        return (u, jnp.where(end, mu_up, mu), jnp.where(end, rho_up, rho), stat, u_keep, j_keep), None
+        return (u, jnp.where(end, mu_up, mu), jnp.where(end, rho_up, rho), stat, u_keep, j_keep, roll), None
 
     xs = (jnp.asarray(eps_s, dtype), jnp.asarray(end_s))
     if phase in ("all", "open"):
         rho = jnp.full(mu.shape, config.rho_init, dtype)
-        _, g0, j0 = _al_many(config, k, d, u[None], mu, rho)
+        _, g0, j0, roll0 = _al_many(config, k, d, u[None], mu, rho, with_rollouts=True)
         u_keep, j_keep = keep(u, g0[0], j0[0], u, jnp.asarray(jnp.inf, dtype), jnp.asarray(config.eps_mm_s, dtype))
-        carry = (u, mu, rho, jnp.zeros((), dtype), u_keep, j_keep)
+        carry = (u, mu, rho, jnp.zeros((), dtype), u_keep, j_keep, tuple(a[0] for a in roll0))
         if n_open:
             carry, _ = jax.lax.scan(functools.partial(body, opened=True), carry,
                                     jax.tree.map(lambda a: a[:n_open], xs), unroll=config.scan_unroll)
-            carry = (project_fused(carry[0], lo, hi, kappa, config.eps_mm_s, d.r),) + carry[1:]
+            u_p = project_fused(carry[0], lo, hi, kappa, config.eps_mm_s, d.r)
+            carry = (u_p,) + carry[1:6] + (rollout_at(u_p),)
         if phase == "open":
             return carry
     carry, _ = jax.lax.scan(functools.partial(body, opened=False), carry, jax.tree.map(lambda a: a[n_open:], xs),
