@@ -369,9 +369,9 @@ START_NAMES = ("reference", "still", "retract", "alternate")
 
 def _extra_start(config: NMPCConfig, name: str, x0, u_rl, x_ref, heading_gain=1.0) -> jax.Array:
     """(H, 2) an extra initial guess: "reference" (centreline-following controls, see
-    :func:`reference_controls`), "still" (u = 0: either sign of v is one step away), or
-    "retract" (the intent with v reversed on the first half of the horizon) or "alternate" (the intent
-    with v reversed on every other step: turning on the spot, where the tube allows no net travel)."""
+    :func:`reference_controls`), "still" (u = 0: either sign of v is one step away), "retract" (the
+    intent with v reversed on the first half of the horizon) or "alternate" (the intent with v reversed
+    on every other step: turning on the spot, where the tube allows no net travel)."""
     h = config.horizon
     if name == "reference":
         return reference_controls(config, x0, x_ref, heading_gain)
@@ -891,7 +891,7 @@ def _run_newton(config, k: _Consts, d: _Data, u, mu, lo, hi, phase="all", carry=
 
     def body(carry, xs, opened):
         # The carry holds u's rollout (the kept candidate's, from the line search): the next model
-        # reuses it instead of rolling u out again (~10% fewer kernels per iteration on CPU).
+        # reuses it instead of rolling u out again (about 5% of a fast solve on CPU; same results).
         u, mu, rho, _, u_keep, j_keep, roll = carry
         eps, end = xs
         if opened:
