@@ -22,11 +22,14 @@ SAC=$P/sac/policy; DDPG=$P/ddpg/policy; PT=
 [ -d $P/sac/lcca/policy ] && { SAC="$P/sac --per-target"; DDPG=$P/ddpg; }
 ls $P/sac $P/ddpg
 W=${WHICH:-compare ablation trajectory}  # which studies (e.g. WHICH=compare CMPARGS=--skip-generalisation TMO=330)
-[[ $W == *compare* ]] && ( /usr/bin/time -v timeout $T python3 experiments/compare_anatomies.py --checkpoint $SAC --checkpoint-ddpg $DDPG ${CMPARGS:-} --out $OUT/r/compare_anatomies > $OUT/r/compare.log 2>&1 ) &
+# NMPCARGS: refinement overrides for all three (session 14), e.g.
+# NMPCARGS="--nmpc tip_heading=lumen --nmpc horizon=5 --nmpc v_ref_mm_s=35.0" (docs/experiments.md, "The lumen heading")
+N=${NMPCARGS:-}
+[[ $W == *compare* ]] && ( /usr/bin/time -v timeout $T python3 experiments/compare_anatomies.py --checkpoint $SAC --checkpoint-ddpg $DDPG ${CMPARGS:-} $N --out $OUT/r/compare_anatomies > $OUT/r/compare.log 2>&1 ) &
 # The sampled ablation runs the deterministic one's program again: from the compilation cache.
-[[ $W == *ablation* ]] && ( /usr/bin/time -v timeout $T python3 experiments/ablation_lambda.py --checkpoint $SAC --out $OUT/r/ablation_lambda > $OUT/r/ablation.log 2>&1;
-  timeout 120 python3 experiments/ablation_lambda.py --checkpoint $SAC --sampled --out $OUT/r/ablation_lambda_sampled >> $OUT/r/ablation.log 2>&1 ) &
-[[ $W == *trajectory* ]] && ( /usr/bin/time -v timeout $T python3 experiments/trajectory_consistency.py --checkpoint $SAC --out $OUT/r/trajectory_consistency > $OUT/r/trajectory.log 2>&1 ) &
+[[ $W == *ablation* ]] && ( /usr/bin/time -v timeout $T python3 experiments/ablation_lambda.py --checkpoint $SAC $N --out $OUT/r/ablation_lambda > $OUT/r/ablation.log 2>&1;
+  timeout 120 python3 experiments/ablation_lambda.py --checkpoint $SAC --sampled $N --out $OUT/r/ablation_lambda_sampled >> $OUT/r/ablation.log 2>&1 ) &
+[[ $W == *trajectory* ]] && ( /usr/bin/time -v timeout $T python3 experiments/trajectory_consistency.py --checkpoint $SAC $N --out $OUT/r/trajectory_consistency > $OUT/r/trajectory.log 2>&1 ) &
 wait
 for f in $W; do echo "== $f"; grep -v "^\s*$" $OUT/r/$f.log | grep -vE "^\s+(Page|Volunt|Invol|Swaps|File sys|Socket|Signals|Average|Exit|Minor|Major|Percent|System time|User time|Command)" | tail -25 | cut -c1-300; done
 cat $OUT/r/gpu.txt
