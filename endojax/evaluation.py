@@ -32,6 +32,7 @@ folder, checkpoint or run folder (`load_policy_params`), reset keys that give a 
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import json
 import math
@@ -703,8 +704,6 @@ def held_out_bank(preset: ExperimentPreset):
 def experiment_nmpc_config(env, preset: ExperimentPreset, overrides=()) -> nmpc.NMPCConfig:
     """The experiments' NMPC (`nmpc_config_for_env` with the preset's `nmpc_kw`), then `overrides`:
     "KEY=VALUE" strings (`--nmpc` on the command line; values as Python literals, else strings)."""
-    import ast
-
     fields = {f.name for f in dataclasses.fields(nmpc.NMPCConfig)}
     kw = dict(preset.nmpc_kw)
     for item in overrides or ():

@@ -650,16 +650,16 @@ def _g_of_d2(d2, dm):
     return (jnp.sqrt(d2 + delta2) - jnp.sqrt(dm * dm + delta2)) / dm
 
 
-def _al_many(config, k: _Consts, d: _Data, u, mu, rho, with_rollouts=False):
-    """AL values (C,), d_C residuals g (C, H - 1) and costs J (C,) of candidates u (C, H, 2); with
-    ``with_rollouts`` also the rollouts (:func:`_rollout_many`: five (C, H + 1) arrays)."""
+def _al_many(config, k: _Consts, d: _Data, u, mu, rho):
+    """AL values (C,), d_C residuals g (C, H - 1), costs J (C,) and rollouts (:func:`_rollout_many`: five
+    (C, H + 1) arrays) of candidates u (C, H, 2)."""
     comps = _rollout_many(k, d.x0, u[..., 0], u[..., 1], d.gain)
     j = jnp.sum(d.rw * (u - d.u_rl) ** 2, axis=(1, 2))
     for i in range(5):
         j = j + jnp.sum(d.sw[:, i] * (comps[i][:, 1:] - d.x_ref[1:, i]) ** 2, axis=1)
     g = _g_of_d2(_min_sq_distance(comps[0][:, 2:], comps[1][:, 2:], d.seg), d.dm)
     al = j + jnp.sum((jnp.maximum(mu + rho * g, 0.0) ** 2 - mu * mu) / (2.0 * rho), axis=1)
-    return (al, g, j, comps) if with_rollouts else (al, g, j)
+    return al, g, j, comps
 
 
 def _gauss_newton(config, mats, d: _Data, u, mu, rho, rollout=None):
@@ -818,7 +818,7 @@ def _newton_step(config, k: _Consts, d: _Data, u, mu, rho, eps, lo, hi, g_limit=
             raw += [u[None] + ts[:, None, None] * (m * step)[None], u[None] - gs[:, None, None] * (m * g2 / metric)[None]]
     raw = jnp.concatenate(raw, axis=0)
     cands = jnp.concatenate([u[None], u_c[None], project_fused(raw, lo, hi, kappa, eps, metric[None])], axis=0)
-    vals, gvals, jvals, rolls = _al_many(config, k, d, cands, mu, rho, with_rollouts=True)
+    vals, gvals, jvals, rolls = _al_many(config, k, d, cands, mu, rho)
     if g_limit is not None:
         ok = jnp.all(gvals <= g_limit, axis=1) | (jnp.arange(cands.shape[0]) == 0)
         vals = jnp.where(ok, jvals, jnp.inf)
@@ -907,7 +907,7 @@ def _run_newton(config, k: _Consts, d: _Data, u, mu, lo, hi, phase="all", carry=
     xs = (jnp.asarray(eps_s, dtype), jnp.asarray(end_s))
     if phase in ("all", "open"):
         rho = jnp.full(mu.shape, config.rho_init, dtype)
-        _, g0, j0, roll0 = _al_many(config, k, d, u[None], mu, rho, with_rollouts=True)
+        _, g0, j0, roll0 = _al_many(config, k, d, u[None], mu, rho)
         u_keep, j_keep = keep(u, g0[0], j0[0], u, jnp.asarray(jnp.inf, dtype), jnp.asarray(config.eps_mm_s, dtype))
         carry = (u, mu, rho, jnp.zeros((), dtype), u_keep, j_keep, tuple(a[0] for a in roll0))
         if n_open:
@@ -999,7 +999,7 @@ def solve(
         # All starts through the homotopy rounds, then only the n_keep best of them (feasible and
         # cheapest first, else least violating) through the remaining rounds.
         opened = jax.vmap(lambda uu, mm: _run_newton(config, k, d, uu, mm, lo, hi, phase="open"))(u0, mu0)
-        _, g_o, j_o = jax.vmap(lambda uu, mm, rr: _al_many(config, k, d, uu[None], mm, rr))(opened[0], opened[1],
+        _, g_o, j_o, _ = jax.vmap(lambda uu, mm, rr: _al_many(config, k, d, uu[None], mm, rr))(opened[0], opened[1],
                                                                                         opened[2])
         viol = jnp.max(g_o[:, 0], axis=-1)
         feas = viol <= _G_FEASIBLE(config)
