@@ -32,7 +32,6 @@ folder, checkpoint or run folder (`load_policy_params`), reset keys that give a 
 
 from __future__ import annotations
 
-import ast
 import dataclasses
 import json
 import math
@@ -48,6 +47,7 @@ import numpy as np
 from endojax.agents.networks import ActorCriticNetworks, NetworkConfig, squashed_gaussian
 from endojax.control import nmpc
 from endojax.control.refine import RefineCarry, init_carry, refine
+from endojax.overrides import field_names, parse_overrides
 from endojax.env.navigation import MILD_RANDOMISATION
 
 
@@ -704,17 +704,8 @@ def held_out_bank(preset: ExperimentPreset):
 def experiment_nmpc_config(env, preset: ExperimentPreset, overrides=()) -> nmpc.NMPCConfig:
     """The experiments' NMPC (`nmpc_config_for_env` with the preset's `nmpc_kw`), then `overrides`:
     "KEY=VALUE" strings (`--nmpc` on the command line; values as Python literals, else strings)."""
-    fields = {f.name for f in dataclasses.fields(nmpc.NMPCConfig)}
-    kw = dict(preset.nmpc_kw)
-    for item in overrides or ():
-        key, sep, value = item.partition("=")
-        if not sep or key not in fields:
-            raise ValueError(f"--nmpc {item!r}: need KEY=VALUE with KEY an NMPCConfig field "
-                             f"({', '.join(sorted(fields))})")
-        try:
-            kw[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            kw[key] = value
+    kw = {**dict(preset.nmpc_kw),
+          **parse_overrides(overrides, field_names(nmpc.NMPCConfig), flag="--nmpc", what="NMPCConfig")}
     return nmpc_config_for_env(env, **kw)
 
 

@@ -34,7 +34,6 @@ Writes ``nmpc_<device>.json`` and ``.md`` into --out.
 from __future__ import annotations
 
 import argparse
-import ast
 import functools
 import json
 import os
@@ -50,6 +49,7 @@ import jax.numpy as jnp
 
 from endojax.control import kinematic, nmpc
 from endojax.control.projection import project
+from endojax.overrides import field_names, parse_overrides as parse_key_values
 
 # ----------------------------------------------------------------------------- instances
 
@@ -397,15 +397,8 @@ def slug(name: str) -> str:
 
 
 def parse_overrides(items):
-    """NMPCConfig overrides from "key=value" strings (values as Python literals)."""
-    out = {}
-    for item in items or []:
-        key, _, value = item.partition("=")
-        try:
-            out[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            out[key] = value
-    return out
+    """NMPCConfig overrides from "key=value" strings (values as Python literals; unknown keys fail)."""
+    return parse_key_values(items, field_names(nmpc.NMPCConfig), what="NMPCConfig")
 
 
 def summarise(config, inst, j_ours, box, curv, dc, j_ref, ok):

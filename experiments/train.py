@@ -17,7 +17,6 @@ A preset is an environment factory plus a TrainConfig; adding one is one entry i
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import json
 import os
@@ -31,6 +30,7 @@ from brax.envs.base import Env
 from endojax.agents.train import TrainConfig, train, train_preset
 from endojax.env.navigation import MILD_RANDOMISATION
 from endojax.env.toy import PointNavigation, PointNavigationConfig
+from endojax.overrides import field_names, parse_override
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,27 +120,23 @@ def _bank_env(**kw) -> Env:
 
 
 def parse_env_override(text: str) -> tuple[str, object]:
-    """`--env-set KEY=VALUE` -> (key, Python literal or string)."""
-    if "=" not in text:
-        raise SystemExit(f"--env-set expects KEY=VALUE, got {text!r}")
-    key, raw = text.split("=", 1)
+    """`--env-set KEY=VALUE` -> (key, Python literal or string); KEY a NavigationConfig or GuidewireConfig
+    field, or make_env's `observation`."""
+    from endojax.env.navigation import NavigationConfig
+    from endojax.sim.guidewire import GuidewireConfig
+
     try:
-        return key, ast.literal_eval(raw)
-    except (ValueError, SyntaxError):
-        return key, raw
+        return parse_override(text, field_names(NavigationConfig, GuidewireConfig) | {"observation"}, flag="--env-set",
+                              what="NavigationConfig / GuidewireConfig")
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
 
 
 def _parse_override(text: str, config: TrainConfig) -> tuple[str, object]:
-    if "=" not in text:
-        raise SystemExit(f"--set expects KEY=VALUE, got {text!r}")
-    key, raw = text.split("=", 1)
-    fields = {f.name for f in dataclasses.fields(TrainConfig)}
-    if key not in fields:
-        raise SystemExit(f"--set: unknown TrainConfig field {key!r}; known: {', '.join(sorted(fields))}")
     try:
-        value = ast.literal_eval(raw)
-    except (ValueError, SyntaxError):
-        value = raw
+        key, value = parse_override(text, field_names(TrainConfig), what="TrainConfig")
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
     if isinstance(getattr(config, key), float) and isinstance(value, int):
         value = float(value)
     return key, value
