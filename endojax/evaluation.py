@@ -595,14 +595,25 @@ NMPC_V_MIN_MM_S = 0.0
 # the paper's "little correction below 0.2" and "MPC-dominated above 0.4": 8% at 0.05, 21% at 0.1,
 # 52% at 0.3, 75% at 0.5 (benchmarks/raw/cpu_session10_2026-12-14/nmpc_authority_vs_lambda.txt).
 NMPC_STATE_WEIGHT_SCALE = 0.03
+# The experiments' tip model and reference: the heading of the projected centreline at the tip instead of
+# the J's pointing (NMPCConfig.tip_heading="lumen", a deviation from the method's model), a 5-step horizon
+# (0.67 s) and the reference at the insertion limit (35 mm/s; NMPCConfig's 15). With the method's model
+# (tip heading, H 20, 15 mm/s) the straight-line prediction along the J leaves the 12 mm tube and the
+# refinement brakes: the `cpu` preset's LSA policy (CPU, 20 episodes) refined at lambda 0.1 arrived 1/20
+# against 20/20 plain; with these settings (50 episodes) 49-50/50 at lambda 0-0.4 with 3-10% fewer steps
+# (sampled policy: 14-19%), 0/50 at 0.5, and at 0.1 a narrower spread of 20 rollouts from one start
+# (benchmarks/raw/cpu_session15_2026-12-14/, docs/experiments.md "The lumen heading").
+EXPERIMENT_REFINE_MODEL = dict(tip_heading="lumen", horizon=5, v_ref_mm_s=35.0)
 
 
 def _experiment_nmpc_kw(**settings) -> tuple:
-    """The experiments' NMPC overrides: `settings` plus d_max, v_min and the scaled state weights."""
+    """The experiments' NMPC overrides: EXPERIMENT_REFINE_MODEL, `settings`, then d_max, v_min and the
+    scaled state weights."""
     base = nmpc.NMPCConfig()
     q = {f: getattr(base, f) * NMPC_STATE_WEIGHT_SCALE
          for f in ("q_position_per_mm2", "q_velocity_s2_per_mm2", "q_heading_per_rad2")}
-    return tuple({**settings, "d_max_mm": D_MAX_MM, "v_min_mm_s": NMPC_V_MIN_MM_S, **q}.items())
+    return tuple({**EXPERIMENT_REFINE_MODEL, **settings, "d_max_mm": D_MAX_MM, "v_min_mm_s": NMPC_V_MIN_MM_S,
+                  **q}.items())
 
 
 @dataclasses.dataclass(frozen=True)
@@ -645,11 +656,11 @@ def _presets() -> dict:
                            learning_starts_env_steps=64, random_actions_env_steps=64, total_env_steps=256,
                            unrolls_per_chunk=2, eval_every_chunks=0, eval_episodes=4, checkpoint_every_chunks=0,
                            update_to_data=1 / 8),
-        # The NMPC dominates the CPU rollout time (~10 ms a solve): a short horizon and few iterations.
+        # The NMPC dominates the CPU rollout time (~10 ms a solve): few iterations (and the full preset's H 5).
         episodes=3, rollouts=6, block=16, lambdas=(0.0, 0.1, 0.5, 1.0), lambda_selected=0.1,
         # The starts as before "alternate" joined the default (1.25x the solves for the cold-solve quality
         # that these rollouts, warm-started after their first step, do not need).
-        nmpc_kw=_experiment_nmpc_kw(horizon=8, outer_iterations=2, inner_iterations=10, homotopy_rounds=1,
+        nmpc_kw=_experiment_nmpc_kw(outer_iterations=2, inner_iterations=10, homotopy_rounds=1,
                                     homotopy_iterations=10, starts=("reference", "still", "retract")),
         held_out_arches=2, trainer_eval=False, budget_s=None,
     )

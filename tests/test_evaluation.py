@@ -164,10 +164,11 @@ def test_nmpc_overrides_from_the_command_line():
     E.add_common_args(ap)
     preset = E.experiment_preset(True)
     base = E.experiment_nmpc_config(FakeEnv(), preset)
-    assert base.tip_heading == "tip" and base.d_max_mm == E.D_MAX_MM and base.dt_s == 0.125
-    args = ap.parse_args(["--quick", "--nmpc", "tip_heading=lumen", "--nmpc", "horizon=5"])
+    assert (base.tip_heading, base.horizon, base.v_ref_mm_s) == ("lumen", 5, 35.0)  # EXPERIMENT_REFINE_MODEL
+    assert base.d_max_mm == E.D_MAX_MM and base.dt_s == 0.125
+    args = ap.parse_args(["--quick", "--nmpc", "tip_heading=tip", "--nmpc", "horizon=20"])
     cfg = E.experiment_nmpc_config(FakeEnv(), preset, args.nmpc)
-    assert (cfg.tip_heading, cfg.horizon) == ("lumen", 5)
+    assert (cfg.tip_heading, cfg.horizon) == ("tip", 20)
     assert (cfg.d_max_mm, cfg.q_position_per_mm2) == (base.d_max_mm, base.q_position_per_mm2)  # the rest as before
     with pytest.raises(ValueError, match="NMPCConfig field"):
         E.experiment_nmpc_config(FakeEnv(), preset, ["horizn=5"])
@@ -212,6 +213,7 @@ def test_experiments_state_weight_scale_spreads_the_refinement_authority():
     kw = dict(E.experiment_preset(False).nmpc_kw)
     scaled = shares(kw)
     unscaled = shares({k: v for k, v in kw.items() if not k.startswith("q_")})
-    # Measured: unscaled 0.66 at lambda 0.1 (0.91 at 0.5); scaled 0.16 at 0.1, 0.53 at 0.5.
+    # Measured (H 5, v_ref 35 since session 15): unscaled 0.82 at lambda 0.1 (0.98 at 0.5); scaled 0.05 at
+    # 0.1, 0.38 at 0.5 (H 20, v_ref 15 before: 0.66 (0.91); 0.16, 0.53).
     assert unscaled[0.1] > 0.5, unscaled
     assert scaled[0.1] < 0.35 and scaled[0.5] > scaled[0.1] + 0.2, scaled
