@@ -4,7 +4,9 @@ and sampled; then the consistency of 20 sampled rollouts from ONE start (same re
 plain against refined, spread about the mean trajectory (arc-length aligned, endojax.metrics).
 Run: python lsa_refine_grid_cpu.py POLICY_DIR [N] [OUT_JSON]
 Other tasks by environment variables: TARGET (lsa), MAX_STEPS (60), SDF (grid), LAMS (0,0.1,0.2,0.3,0.4,0.5),
-SLAMS (sampled rows: 0.1,0.2,0.3); e.g. the gpu-arch LCCA policy: TARGET=lcca MAX_STEPS=200.
+SLAMS (sampled rows: 0.1,0.2,0.3), NMPC (comma-separated --nmpc overrides of the experiments' NMPC; the lumen
+heading, H 5 and v_ref 35 unless told), CONS (0: no consistency rollouts); e.g. the gpu-arch LCCA policy:
+TARGET=lcca MAX_STEPS=200; the method's tip model: NMPC=tip_heading=tip,horizon=20,v_ref_mm_s=15.0.
 """
 import os
 import json
@@ -30,8 +32,10 @@ env = make_env(default_arch(), targets=(target,), max_steps=int(os.environ.get("
 preset = E.experiment_preset(False)
 pol = E.load_policy_params(pol_dir)
 keys = E.keys_for_target(env, target, n, 0)
-ncfg = E.experiment_nmpc_config(env, preset, ("tip_heading=lumen", "horizon=5", "v_ref_mm_s=35.0"))
-out = {"policy": pol_dir, "episodes": n, "target": target, "env": repr(env.config), "nmpc": "experiments' fast NMPC, tip_heading=lumen, horizon=5, v_ref_mm_s=35",
+overrides = tuple(x for x in os.environ.get("NMPC", "tip_heading=lumen,horizon=5,v_ref_mm_s=35.0").split(",") if x)
+ncfg = E.experiment_nmpc_config(env, preset, overrides)
+out = {"policy": pol_dir, "episodes": n, "target": target, "env": repr(env.config),
+       "nmpc": "experiments' fast NMPC with " + ", ".join(overrides), "nmpc_config": repr(ncfg),
        "rows": {}, "consistency": {}}
 
 lams = tuple(float(x) for x in os.environ.get("LAMS", "0,0.1,0.2,0.3,0.4,0.5").split(","))
@@ -61,20 +65,21 @@ for i, (name, sto, on, lam) in enumerate(rows):
           + (f"  Welch p {t['p']:.2g}" if t else ""), flush=True)
 
 # Consistency: 20 sampled rollouts from one start (reset key 0), plain and refined at 0.1 / 0.3.
-R = 20
-one = np.repeat(keys[:1], R, axis=0)
-pkeys = np.asarray(jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(7), i))(np.arange(R)))
-crow = [("plain", False, 0.0), ("refined l=0.1", True, 0.1), ("refined l=0.3", True, 0.3)]
-clanes = E.concat_lanes(*[E.make_lanes(one, pkeys, stochastic=True, refine_on=on, lambda_mpc=lam) for _, on, lam in crow])
-res = E.make_evaluator(env, pol.spec, ncfg, block=clanes.size, record=True).run(pol.params, clanes)
-for i, (name, on, lam) in enumerate(crow):
-    sl = slice(i * R, (i + 1) * R)
-    sp = M.trajectory_consistency(res["tip_mm"][sl], res["traj_len"][sl], align="arclength")
-    out["consistency"][name] = {"success": M.success_rate(res["success"][sl]),
-                                "steps": M.mean_std(res["steps"][sl]), **sp}
-    print(f"consistency {name:14s} success {int(np.sum(res['success'][sl]))}/{R} steps {np.mean(res['steps'][sl]):.1f} +- "
-          f"{np.std(res['steps'][sl]):.1f}  " + "  ".join(f"{k} {sp[k]:.2f}" for k in ("sigma_x", "sigma_y", "sigma_z", "sigma_w_xy", "sigma_w_xz", "sigma_w_3d")),
-          flush=True)
+R = 20 if os.environ.get("CONS", "1") != "0" else 0  # (CONS=0: skipped)
+if R:
+    one = np.repeat(keys[:1], R, axis=0)
+    pkeys = np.asarray(jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(7), i))(np.arange(R)))
+    crow = [("plain", False, 0.0), ("refined l=0.1", True, 0.1), ("refined l=0.3", True, 0.3)]
+    clanes = E.concat_lanes(*[E.make_lanes(one, pkeys, stochastic=True, refine_on=on, lambda_mpc=lam) for _, on, lam in crow])
+    res = E.make_evaluator(env, pol.spec, ncfg, block=clanes.size, record=True).run(pol.params, clanes)
+    for i, (name, on, lam) in enumerate(crow):
+        sl = slice(i * R, (i + 1) * R)
+        sp = M.trajectory_consistency(res["tip_mm"][sl], res["traj_len"][sl], align="arclength")
+        out["consistency"][name] = {"success": M.success_rate(res["success"][sl]),
+                                    "steps": M.mean_std(res["steps"][sl]), **sp}
+        print(f"consistency {name:14s} success {int(np.sum(res['success'][sl]))}/{R} steps {np.mean(res['steps'][sl]):.1f} +- "
+              f"{np.std(res['steps'][sl]):.1f}  " + "  ".join(f"{k} {sp[k]:.2f}" for k in ("sigma_x", "sigma_y", "sigma_z", "sigma_w_xy", "sigma_w_xz", "sigma_w_3d")),
+              flush=True)
 with open(out_path, "w") as f:
     json.dump(E.to_jsonable(out), f, indent=1)
 print("wrote", out_path)
