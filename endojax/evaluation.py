@@ -47,8 +47,8 @@ import numpy as np
 from endojax.agents.networks import ActorCriticNetworks, NetworkConfig, squashed_gaussian
 from endojax.control import nmpc
 from endojax.control.refine import RefineCarry, init_carry, refine
-from endojax.overrides import field_names, parse_overrides
 from endojax.env.navigation import MILD_RANDOMISATION
+from endojax.overrides import field_names, parse_overrides
 
 
 # ----------------------------------------------------------------------------- policies
@@ -601,8 +601,9 @@ NMPC_STATE_WEIGHT_SCALE = 0.03
 # (tip heading, H 20, 15 mm/s) the straight-line prediction along the J leaves the 12 mm tube and the
 # refinement brakes: the `cpu` preset's LSA policy (CPU, 20 episodes) refined at lambda 0.1 arrived 1/20
 # against 20/20 plain; with these settings (50 episodes) 49-50/50 at lambda 0-0.4 with 3-10% fewer steps
-# (sampled policy: 14-19%), 0/50 at 0.5, and at 0.1 a narrower spread of 20 rollouts from one start
-# (benchmarks/raw/cpu_session15_2026-12-14/, docs/experiments.md "The lumen heading").
+# (sampled policy: 14-19%), 0/50 at 0.5, and at 0.1 a narrower spread of 20 rollouts from one start; an
+# LCCA policy (50 episodes) arrived 30/50 at lambda 0.2 against 18/50 plain (the method's model: 0/50)
+# (benchmarks/raw/cpu_session15_2026-12-14/, docs/experiments.md "The lumen heading with a learned policy").
 EXPERIMENT_REFINE_MODEL = dict(tip_heading="lumen", horizon=5, v_ref_mm_s=35.0)
 
 

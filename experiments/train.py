@@ -126,8 +126,8 @@ def parse_env_override(text: str) -> tuple[str, object]:
     from endojax.sim.guidewire import GuidewireConfig
 
     try:
-        return parse_override(text, field_names(NavigationConfig, GuidewireConfig) | {"observation"}, flag="--env-set",
-                              what="NavigationConfig / GuidewireConfig")
+        fields = field_names(NavigationConfig, GuidewireConfig) | {"observation"}
+        return parse_override(text, fields, flag="--env-set", what="NavigationConfig / GuidewireConfig")
     except ValueError as e:
         raise SystemExit(str(e)) from None
 
