@@ -581,12 +581,12 @@ HELD_OUT_SEED = 2026  # generated arches for the generalisation row (training us
 # 11-16 mm); it does not bound the tip inside the 3-6 mm branches (a per-point, radius-aware
 # bound would; see docs/experiments.md).
 D_MAX_MM = 12.0
-# No retraction by the refinement [mm/s]. Measured necessary with the env before commit a8dcfef
-# (quick run with the env's limits: every "ours" episode failed in its first steps) and before the
-# retraction guard's fix (session 12: a SAC policy refined with retraction failed 5 of 6 LCCA
-# episodes). Since then 30 scripted refined lanes had no failures with retraction allowed, but the
-# learned-policy case is not re-measured, so it stays 0 (docs/experiments.md).
-NMPC_V_MIN_MM_S = 0.0
+# The refinement may retract at the env's limit (v_min = -v_max; `nmpc_config_for_env`). Until session 15
+# the experiments forbade it (v_min 0: with the env before commit a8dcfef every refined quick episode failed,
+# and before the retraction guard's fix a refined SAC policy failed 5 of 6 LCCA episodes). Re-measured with
+# learned policies (CPU, 50 episodes each, benchmarks/raw/cpu_session15_2026-12-14/): the LSA policy refined
+# as with v_min 0 (50/50 at lambda 0.2-0.3, 7.5-9.8% fewer steps); the LCCA policy, sampled, arrived 24-27/50
+# at lambda 0.1-0.2 (plain 29/50) where v_min 0 stalled it to 6/50 (it retracts to re-aim the J).
 # Scale of the NMPC's state weights Q in the experiments (NMPCConfig's Q times this). With the
 # default Q the reference term saturates the refinement from lambda ~0.05 on (intervention at 0.1
 # is 87% of that at 1, 360 solves on env states), so a lambda sweep over [0, 1] mostly measures
@@ -608,13 +608,12 @@ EXPERIMENT_REFINE_MODEL = dict(tip_heading="lumen", horizon=5, v_ref_mm_s=35.0)
 
 
 def _experiment_nmpc_kw(**settings) -> tuple:
-    """The experiments' NMPC overrides: EXPERIMENT_REFINE_MODEL, `settings`, then d_max, v_min and the
-    scaled state weights."""
+    """The experiments' NMPC overrides: EXPERIMENT_REFINE_MODEL, `settings`, then d_max and the scaled
+    state weights (the actuator limits come from the env: `nmpc_config_for_env`)."""
     base = nmpc.NMPCConfig()
     q = {f: getattr(base, f) * NMPC_STATE_WEIGHT_SCALE
          for f in ("q_position_per_mm2", "q_velocity_s2_per_mm2", "q_heading_per_rad2")}
-    return tuple({**EXPERIMENT_REFINE_MODEL, **settings, "d_max_mm": D_MAX_MM, "v_min_mm_s": NMPC_V_MIN_MM_S,
-                  **q}.items())
+    return tuple({**EXPERIMENT_REFINE_MODEL, **settings, "d_max_mm": D_MAX_MM, **q}.items())
 
 
 @dataclasses.dataclass(frozen=True)

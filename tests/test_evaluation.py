@@ -166,6 +166,7 @@ def test_nmpc_overrides_from_the_command_line():
     base = E.experiment_nmpc_config(FakeEnv(), preset)
     assert (base.tip_heading, base.horizon, base.v_ref_mm_s) == ("lumen", 5, 35.0)  # EXPERIMENT_REFINE_MODEL
     assert base.d_max_mm == E.D_MAX_MM and base.dt_s == 0.125
+    assert (base.v_min_mm_s, base.v_max_mm_s) == (-35.0, 35.0)  # the env's limits: the refinement may retract
     args = ap.parse_args(["--quick", "--nmpc", "tip_heading=tip", "--nmpc", "horizon=20"])
     cfg = E.experiment_nmpc_config(FakeEnv(), preset, args.nmpc)
     assert (cfg.tip_heading, cfg.horizon) == ("tip", 20)
