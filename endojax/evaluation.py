@@ -581,12 +581,6 @@ HELD_OUT_SEED = 2026  # generated arches for the generalisation row (training us
 # 11-16 mm); it does not bound the tip inside the 3-6 mm branches (a per-point, radius-aware
 # bound would; see docs/experiments.md).
 D_MAX_MM = 12.0
-# The refinement may retract at the env's limit (v_min = -v_max; `nmpc_config_for_env`). Until session 15
-# the experiments forbade it (v_min 0: with the env before commit a8dcfef every refined quick episode failed,
-# and before the retraction guard's fix a refined SAC policy failed 5 of 6 LCCA episodes). Re-measured with
-# learned policies (CPU, 50 episodes each, benchmarks/raw/cpu_session15_2026-12-14/): the LSA policy refined
-# as with v_min 0 (50/50 at lambda 0.2-0.3, 7.5-9.8% fewer steps); the LCCA policy, sampled, arrived 24-27/50
-# at lambda 0.1-0.2 (plain 29/50) where v_min 0 stalled it to 6/50 (it retracts to re-aim the J).
 # Scale of the NMPC's state weights Q in the experiments (NMPCConfig's Q times this). With the
 # default Q the reference term saturates the refinement from lambda ~0.05 on (intervention at 0.1
 # is 87% of that at 1, 360 solves on env states), so a lambda sweep over [0, 1] mostly measures
@@ -600,13 +594,19 @@ NMPC_STATE_WEIGHT_SCALE = 0.03
 # (0.67 s) and the reference at the insertion limit (35 mm/s; NMPCConfig's 15). With the method's model
 # (tip heading, H 20, 15 mm/s) the straight-line prediction along the J leaves the 12 mm tube and the
 # refinement brakes: the `cpu` preset's LSA policy (CPU, 20 episodes) refined at lambda 0.1 arrived 1/20
-# against 20/20 plain; with these settings (50 episodes) 49-50/50 at lambda 0-0.4 with 3-10% fewer steps
+# against 20/20 plain; with these settings (50 episodes, v_min 0 then) 49-50/50 at lambda 0-0.4 with 3-10% fewer steps
 # (sampled policy: 14-19%), 0/50 at 0.5, and at 0.1 a narrower spread of 20 rollouts from one start; an
 # LCCA policy (50 episodes) arrived 30/50 at lambda 0.2 against 18/50 plain (the method's model: 0/50)
 # (benchmarks/raw/cpu_session15_2026-12-14/, docs/experiments.md "The lumen heading with a learned policy").
 EXPERIMENT_REFINE_MODEL = dict(tip_heading="lumen", horizon=5, v_ref_mm_s=35.0)
 
 
+# The refinement may retract at the env's limit (v_min = -v_max; `nmpc_config_for_env`). Until session 15
+# the experiments forbade it (v_min 0: with the env before commit a8dcfef every refined quick episode failed,
+# and before the retraction guard's fix a refined SAC policy failed 5 of 6 LCCA episodes). Re-measured with
+# learned policies (CPU, 50 episodes each, benchmarks/raw/cpu_session15_2026-12-14/): the LSA policy refined
+# as with v_min 0 (50/50 at lambda 0.2-0.3, 7.5-9.8% fewer steps); the LCCA policy, sampled, arrived 24-27/50
+# at lambda 0.1-0.2 (plain 29/50) where v_min 0 stalled it to 6/50 (it retracts to re-aim the J).
 def _experiment_nmpc_kw(**settings) -> tuple:
     """The experiments' NMPC overrides: EXPERIMENT_REFINE_MODEL, `settings`, then d_max and the scaled
     state weights (the actuator limits come from the env: `nmpc_config_for_env`)."""

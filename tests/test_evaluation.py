@@ -214,7 +214,7 @@ def test_experiments_state_weight_scale_spreads_the_refinement_authority():
     kw = dict(E.experiment_preset(False).nmpc_kw)
     scaled = shares(kw)
     unscaled = shares({k: v for k, v in kw.items() if not k.startswith("q_")})
-    # Measured (H 5, v_ref 35 since session 15): unscaled 0.82 at lambda 0.1 (0.98 at 0.5); scaled 0.05 at
-    # 0.1, 0.38 at 0.5 (H 20, v_ref 15 before: 0.66 (0.91); 0.16, 0.53).
+    # Measured (H 5, v_ref 35, v_min -35 since session 15): unscaled 0.75 at lambda 0.1 (1.01 at 0.5); scaled
+    # 0.05 at 0.1, 0.38 at 0.5 (H 20, v_ref 15, v_min 0 before: 0.66 (0.91); 0.16, 0.53).
     assert unscaled[0.1] > 0.5, unscaled
     assert scaled[0.1] < 0.35 and scaled[0.5] > scaled[0.1] + 0.2, scaled
