@@ -1,8 +1,9 @@
 """Batched, jitted evaluation rollouts of a policy (optionally NMPC-refined) on a NavigationEnv.
 
 One call of the compiled program runs a block of `B` independent episodes ("lanes") from
-fixed reset keys for up to `max_steps` control steps in ONE `lax.scan` (nothing returns to
-Python per step). Each lane has its own
+fixed reset keys for up to `max_steps` control steps in one jitted loop (nothing returns to
+Python per step; `early_exit.scan_until_done`: it stops once all the block's episodes have ended).
+Each lane has its own
 
     reset_key (2,) uint32   the env.reset key: anatomy, target and randomisation of the episode
     policy_key (2,) uint32  the policy-sampling stream (used only where stochastic)
@@ -47,6 +48,7 @@ import numpy as np
 from endojax.agents.networks import ActorCriticNetworks, NetworkConfig, squashed_gaussian
 from endojax.control import nmpc
 from endojax.control.refine import RefineCarry, init_carry, refine
+from endojax.early_exit import scan_until_done
 from endojax.env.navigation import MILD_RANDOMISATION
 from endojax.overrides import field_names, parse_overrides
 
@@ -317,7 +319,8 @@ def _build_program(env, spec: PolicySpec, ncfg: Optional[nmpc.NMPCConfig], block
             return (st, lstm, warm, active & ~done, acc), out
 
         init = (st, lstm, warm, jnp.ones((B,), bool), acc)
-        (st_end, _, _, active, acc), traj = jax.lax.scan(step, init, jnp.arange(max_steps))
+        # stops once the block's episodes have all ended (they are frozen: the same result)
+        (st_end, _, _, active, acc), traj, _ = scan_until_done(step, init, max_steps, lambda c: c[3])
         n = jnp.maximum(acc["length"], 1).astype(jnp.float32)
         out = {m: acc[m] for m in metric_names}
         out.update({

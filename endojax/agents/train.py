@@ -68,6 +68,7 @@ from flax import struct
 
 from endojax.agents import ddpg, normalization, replay, sac
 from endojax.agents.networks import ActorCriticNetworks, Carry, NetworkConfig
+from endojax.early_exit import scan_until_done
 
 
 # --------------------------------------------------------------------------------------
@@ -854,7 +855,7 @@ def make_train(env: Env, config: TrainConfig) -> Trainer:
         acc0 = {"return": jnp.zeros((E,)), "length": jnp.zeros((E,), jnp.int32),
                 **{m: jnp.zeros((E,)) for m in metric_names}}
         init_carry = (states, networks.initial_carry((E,)), jnp.ones((E,), bool), acc0)
-        (_, _, _, acc), _ = jax.lax.scan(step, init_carry, jnp.arange(cfg.episode_length))
+        (_, _, _, acc), _, _ = scan_until_done(step, init_carry, cfg.episode_length, lambda c: c[2])
         return acc
 
     if mesh is None:
