@@ -3,7 +3,7 @@
 # adaptive, plus CUDA-graph command buffers for the latency-bound loops). Needs gpu_src (HEAD), gpu_r0 (11ad63a),
 # gpu_r1 (3cf43ab), gpu_r2 (43fd4b8) as for bench10.sh; carry [.whl]. Parts, in order:
 # 1. bench_env.py 2048 envs x 10 segments (analytic SDF) at 11ad63a and at HEAD (the throughput halving: env or not?)
-# 2. the same at HEAD with XLA command buffers for while loops and conditionals too (CB below)
+# 2. the same at HEAD with XLA command buffers for while loops and conditionals too (CB below); ONLY_ENV=1 stops here
 # 3. bench_nmpc.py fast at 4096 (issue 5's step), default flags and CB
 # 4. if HEAD's env is >= 1.3x slower than 11ad63a's: env at 3cf43ab and 43fd4b8 (before/after the two-slot contacts);
 #    else the training loop (bench_train gpu-arch, 2 chunks, no mid-run evaluation) at HEAD and at 11ad63a.
@@ -26,6 +26,7 @@ envrun() {  # dir tag flags
 envrun gpu_r0 r0 "$BASE"
 envrun gpu_src head "$BASE"
 envrun gpu_src head_cb "$CB"
+[ "${ONLY_ENV:-0}" = 1 ] && exit 0
 for f in base cb; do
   S=$SECONDS; [ $f = base ] && FL="$BASE" || FL="$CB"
   (cd $ROOT/gpu_src && XLA_FLAGS="$FL" PYTHONPATH=/tmp/site:$ROOT/gpu_src:$ROOT/gpu_src/experiments timeout ${TNMPC:-100} \
