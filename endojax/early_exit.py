@@ -3,10 +3,11 @@
 Evaluation rollouts freeze finished episodes and run every lane to the step limit, so a block whose
 episodes all end early (a good policy reaches its target in half the limit) kept paying for the rest.
 :func:`scan_until_done` runs the same step in chunks of ``chunk`` steps inside a ``lax.while_loop`` and
-stops after the first chunk that leaves no episode running. The step must leave a finished episode's
-carry unchanged (frozen); then the result equals the full scan's: the carry, and per-step outputs whose
-rows after the stop repeat the last row computed (what the frozen steps would have output, if the step's
-output is a function of the frozen carry).
+stops after the first chunk that leaves no episode running. Where the step freezes a finished episode's
+state, that state equals the full scan's, and so do per-step outputs computed from it: their rows after
+the stop repeat the last row computed, which is what the frozen steps would have output. Parts of the
+carry that keep changing after an episode ends (e.g. a policy's recurrent state, which no result reads)
+stop where the loop stops.
 """
 
 from __future__ import annotations
