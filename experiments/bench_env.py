@@ -31,8 +31,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from endojax import kernel_profile
 from endojax.anatomy.arch import default_arch
 from endojax.env.navigation import NavigationEnv, make_env
+from endojax.sim import physics as physics_lib
 from experiments_common import device_name, device_slug
 
 
@@ -246,6 +248,15 @@ def stage_profile(env: NavigationEnv, batch: int, warm_steps: int = 10, repeats:
     return out
 
 
+def trace_profile(env: NavigationEnv, batch: int, steps: int, calls: int = 3) -> kernel_profile.KernelProfile:
+    """The measured kernels of `make_rollout`'s program (one compile), summed over the physics step's stages
+    (`physics.PHYSICS_SCOPES`; "other": the env around it, the random actions and the resets)."""
+    run = make_rollout(env, batch, steps)
+    compiled = run.lower(jax.random.PRNGKey(0)).compile()
+    return kernel_profile.profile_compiled(compiled, lambda i: (jax.random.PRNGKey(10 + i),),
+                                           physics_lib.PHYSICS_SCOPES, calls=calls)
+
+
 def segments_to_wire(n: int) -> dict:
     """A wire of n segments: about 40% in the fine tip, the rest in the graded body (20 = the default wire)."""
     n_tip = max(2, int(round(0.4 * n)))
@@ -302,6 +313,9 @@ def main(argv=None):
     ap.add_argument("--stress-chunk", type=int, default=50, help="control steps per compiled stress call")
     ap.add_argument("--stages", action="store_true", help="profile the stages of one physics step instead "
                     "(first batch and segment count; per sdf mode); writes env_stages_<device>.json")
+    ap.add_argument("--trace", action="store_true", help="instead: trace the first batch and segment count's "
+                    "rollout (--steps control steps) with the JAX profiler and write its kernel time per physics "
+                    "stage and its top kernels (env_trace_<device>.json and .md)")
     ap.add_argument("--tag", default="", help="suffix of the output file names")
     ap.add_argument("--out", default="benchmarks")
     args = ap.parse_args(argv)
@@ -330,6 +344,26 @@ def main(argv=None):
         out.mkdir(parents=True, exist_ok=True)
         (out / f"env_stages_{device_slug(name)}.json").write_text(json.dumps(rows, indent=1))
         return rows
+
+    if args.trace:
+        recs, text = [], []
+        for sdf_mode in args.sdf.split(","):
+            env = env_for(segments[0], sdf_mode)
+            prof = trace_profile(env, batches[0], args.steps)
+            recs.append({"device": name, **_record(env, batches[0]), "steps_per_call": args.steps,
+                         "env_steps_per_s": batches[0] * args.steps / (prof.wall_us * 1e-6),
+                         "kernels_per_physics_step": prof.kernels_per_call / (args.steps * env.substeps),
+                         **prof.to_json()})
+            print(json.dumps({k: v for k, v in recs[-1].items() if k != "top_ops"}), flush=True)
+            text.append(kernel_profile.markdown(
+                prof, f"Kernels of the environment rollout on {name}: {batches[0]} envs x {args.steps} control "
+                      f"steps, {env.wire.n_segments}-segment wire, {env.substeps} substeps, sdf={sdf_mode}"))
+        out.mkdir(parents=True, exist_ok=True)
+        stem = f"env_trace_{device_slug(name)}" + (f"_{args.tag}" if args.tag else "")
+        (out / f"{stem}.json").write_text(json.dumps(recs, indent=1))
+        (out / f"{stem}.md").write_text(f"jax {jax.__version__}\n\n" + "\n".join(text))
+        print(f"wrote {out / stem}.json and .md")
+        return recs
 
     if args.stress_env_steps:
         rec = {"device": name, **stress(env_for(segments[0], args.sdf.split(",")[0]), batches[0],

@@ -239,6 +239,10 @@ def chain_kinematics(m: mjx.Model, d: mjx.Data, joint: str, unroll: int = 1) -> 
 
 INTRODUCER_BEND_KEPT = 0.01  # fraction of the J rest bend kept by `init` for the wire inside the introducer
 
+# The stages of one physics step as jax.named_scope paths, in the step's order (kernel_profile sums over them).
+PHYSICS_SCOPES = ("physics/tree", "physics/contacts", "physics/rows", "physics/velocity", "physics/solve",
+                  "physics/integrate")
+
 
 def _no_eulerdamp(m: mjx.Model) -> mjx.Model:
     return m.tree_replace({"opt.disableflags": m.opt.disableflags | mjx.DisableBit.EULERDAMP})
@@ -426,39 +430,45 @@ def make_physics(config: gw.GuidewireConfig = gw.GuidewireConfig(), sdf_fn: Opti
     def step(m: mjx.Model, d: mjx.Data, ctrl: jax.Array, sdf_fn: Optional[SdfFn] = None):
         sdf = get_sdf(sdf_fn)
         d = d.replace(ctrl=clip_ctrl(d, ctrl))
-        # fwd_position, unrolled
-        d = kin(m, d)
-        d = mjx.com_pos(m, d)
-        d = mjx.camlight(m, d)
-        d = mjx.tendon(m, d)
-        d = mjx.crb(m, d)
-        d = mjx.tendon_armature(m, d)
+        # The named scopes (PHYSICS_SCOPES) only label the program's kernels, for endojax.kernel_profile.
+        with jax.named_scope("physics/tree"):  # fwd_position, unrolled
+            d = kin(m, d)
+            d = mjx.com_pos(m, d)
+            d = mjx.camlight(m, d)
+            d = mjx.tendon(m, d)
+            d = mjx.crb(m, d)
+            d = mjx.tendon_armature(m, d)
         # (mjx.factor_m moves to _implicit_solve, which factors the implicit update's matrix instead)
-        d = mjx.collision(m, d)
-        if config.wall_contact:
-            d, deep, margin = contact_lib.write_sdf_contacts(m, d, sdf, layout, config.contact_samples,
-                                                             config.contact_refine)
-            pen, outside = jnp.max(deep.penetration), jnp.max(deep.sdf) > 0.0
-        else:
-            pen, outside = jnp.array(-jnp.inf), jnp.array(False)
-        d = mjx.make_constraint(m, d)
-        if config.wall_contact:
-            d = contact_lib.speculative_rows(m, d, margin, force_rows, slot_bodies)
-        d = mjx.transmission(m, d)
-        # rest of forward
-        d = mjx.sensor_pos(m, d)
-        d = mjx.fwd_velocity(m, d)
-        d = mjx.sensor_vel(m, d)
-        d = mjx.fwd_actuation(m, d)
-        # fwd_acceleration without its solve (done in _implicit_solve)
-        qfrc_applied = d.qfrc_applied + mjx.xfrc_accumulate(m, d)
-        d = d.replace(qfrc_smooth=d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator + qfrc_applied)
+        with jax.named_scope("physics/contacts"):
+            d = mjx.collision(m, d)
+            if config.wall_contact:
+                d, deep, margin = contact_lib.write_sdf_contacts(m, d, sdf, layout, config.contact_samples,
+                                                                 config.contact_refine)
+                pen, outside = jnp.max(deep.penetration), jnp.max(deep.sdf) > 0.0
+            else:
+                pen, outside = jnp.array(-jnp.inf), jnp.array(False)
+        with jax.named_scope("physics/rows"):
+            d = mjx.make_constraint(m, d)
+            if config.wall_contact:
+                d = contact_lib.speculative_rows(m, d, margin, force_rows, slot_bodies)
+        with jax.named_scope("physics/velocity"):
+            d = mjx.transmission(m, d)
+            # rest of forward
+            d = mjx.sensor_pos(m, d)
+            d = mjx.fwd_velocity(m, d)
+            d = mjx.sensor_vel(m, d)
+            d = mjx.fwd_actuation(m, d)
+            # fwd_acceleration without its solve (done in _implicit_solve)
+            qfrc_applied = d.qfrc_applied + mjx.xfrc_accumulate(m, d)
+            d = d.replace(qfrc_smooth=d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator + qfrc_applied)
         # Constraint solve against the implicit integrator's mass matrix (see _implicit_solve), then advance.
-        d = _implicit_solve(m, d, config.integrator)
-        d = mjx.euler(_no_eulerdamp(m), d)
-        if hold:  # beyond its force limit the wire slips in the drive: the reference stays near the wire
-            q = d.qpos[act_q]
-            d = d.replace(act=d.act.at[act_adr].set(jnp.clip(d.act[act_adr], q - slip, q + slip)))
+        with jax.named_scope("physics/solve"):
+            d = _implicit_solve(m, d, config.integrator)
+        with jax.named_scope("physics/integrate"):
+            d = mjx.euler(_no_eulerdamp(m), d)
+            if hold:  # beyond its force limit the wire slips in the drive: the reference stays near the wire
+                q = d.qpos[act_q]
+                d = d.replace(act=d.act.at[act_adr].set(jnp.clip(d.act[act_adr], q - slip, q + slip)))
 
         if config.wall_contact:
             f = d._impl.efc_force[force_rows].sum(axis=1)
@@ -531,5 +541,5 @@ def set_friction(model: mjx.Model, mu: jax.Array) -> mjx.Model:
     return model.replace(pair_friction=model.pair_friction.at[:, :2].set(mu))
 
 
-__all__ = ["Physics", "StepStats", "WireState", "load_model", "make_physics", "set_insertion", "scale_stiffness",
+__all__ = ["PHYSICS_SCOPES", "Physics", "StepStats", "WireState", "load_model", "make_physics", "set_insertion", "scale_stiffness",
            "set_friction"]
