@@ -45,6 +45,7 @@ class KernelProfile:
     kernel_us: float  # summed kernel time of one traced call
     kernels_per_call: float
     by_scope: dict  # scope -> kernel us per call, largest first
+    launches_by_scope: dict  # scope -> kernel launches per call
     top_ops: list  # [{"op", "opcode", "scope", "us", "count"}] per call, largest first
 
     @property
@@ -121,18 +122,20 @@ def summarise(events: list[dict], hlo_text: str, calls: int, scopes: Sequence[st
         count[op] += 1
     if not us:
         raise RuntimeError(f"the trace holds no kernel events of module {module}")
-    by_scope = defaultdict(float)
+    by_scope, launches = defaultdict(float), defaultdict(float)
     rows = []
     for op, t in us.items():
         opcode, op_name = instrs.get(op, ("?", ""))
         sc = scope_of(op_name, scopes)
         by_scope[sc] += t / calls
+        launches[sc] += count[op] / calls
         rows.append({"op": op, "opcode": opcode, "scope": sc, "us": t / calls, "count": count[op] / calls})
     rows.sort(key=lambda r: -r["us"])
     return KernelProfile(
         module=module, calls=calls, wall_us=wall_us, kernel_us=sum(us.values()) / calls,
         kernels_per_call=sum(count.values()) / calls,
-        by_scope=dict(sorted(by_scope.items(), key=lambda kv: -kv[1])), top_ops=rows[:top])
+        by_scope=dict(sorted(by_scope.items(), key=lambda kv: -kv[1])),
+        launches_by_scope={s: launches[s] for s in sorted(by_scope, key=lambda s: -by_scope[s])}, top_ops=rows[:top])
 
 
 def profile_compiled(compiled: Any, args: Callable[[int], tuple] | tuple, scopes: Sequence[str], calls: int = 3,
@@ -166,9 +169,9 @@ def markdown(profile: KernelProfile, title: str) -> str:
              f"Module `{p.module}`, {p.calls} traced calls: {p.kernel_us:,.0f} us of kernels per call "
              f"({p.kernels_per_call:,.0f} kernels), {p.wall_us:,.0f} us wall per untraced call "
              f"(busy fraction {p.busy_fraction:.2f}).", "",
-             "| scope | us per call | share |", "|---|---|---|"]
+             "| scope | us per call | share | launches per call |", "|---|---|---|---|"]
     for s, t in p.by_scope.items():
-        lines.append(f"| {s} | {t:,.0f} | {t / p.kernel_us:.1%} |")
+        lines.append(f"| {s} | {t:,.0f} | {t / p.kernel_us:.1%} | {p.launches_by_scope[s]:,.0f} |")
     lines += ["", "| kernel | opcode | scope | us per call | launches per call |", "|---|---|---|---|---|"]
     for r in p.top_ops:
         lines.append(f"| `{r['op']}` | {r['opcode']} | {r['scope']} | {r['us']:,.1f} | {r['count']:g} |")

@@ -55,6 +55,7 @@ def test_summarise_hand_computed():
     assert p.kernels_per_call == pytest.approx(2.5)
     assert p.by_scope == pytest.approx({"a": 10.0, "a/b": 4.0, "other": 1.0})
     assert list(p.by_scope) == ["a", "a/b", "other"]
+    assert p.launches_by_scope == {"a": 1.0, "a/b": 1.0, "other": 0.5}
     assert [r["op"] for r in p.top_ops] == ["dot.3", "add_fusion", "sort.2"]
     assert p.top_ops[1]["count"] == 1.0
     assert p.busy_fraction == pytest.approx(15.0 / 40.0)
