@@ -46,7 +46,8 @@ class KernelProfile:
     kernels_per_call: float
     by_scope: dict  # scope -> kernel us per call, largest first
     launches_by_scope: dict  # scope -> kernel launches per call
-    top_ops: list  # [{"op", "opcode", "scope", "us", "count"}] per call, largest first
+    top_ops: list  # [{"op", "opcode", "scope", "us", "count", "source"}] per call, largest first; source: the
+    # last three components of the instruction's op_name (what JAX traced it from)
 
     @property
     def busy_fraction(self) -> float:
@@ -129,7 +130,8 @@ def summarise(events: list[dict], hlo_text: str, calls: int, scopes: Sequence[st
         sc = scope_of(op_name, scopes)
         by_scope[sc] += t / calls
         launches[sc] += count[op] / calls
-        rows.append({"op": op, "opcode": opcode, "scope": sc, "us": t / calls, "count": count[op] / calls})
+        rows.append({"op": op, "opcode": opcode, "scope": sc, "us": t / calls, "count": count[op] / calls,
+                     "source": "/".join(op_name.split("/")[-3:])})
     rows.sort(key=lambda r: -r["us"])
     return KernelProfile(
         module=module, calls=calls, wall_us=wall_us, kernel_us=sum(us.values()) / calls,
@@ -172,7 +174,7 @@ def markdown(profile: KernelProfile, title: str) -> str:
              "| scope | us per call | share | launches per call |", "|---|---|---|---|"]
     for s, t in p.by_scope.items():
         lines.append(f"| {s} | {t:,.0f} | {t / p.kernel_us:.1%} | {p.launches_by_scope[s]:,.0f} |")
-    lines += ["", "| kernel | opcode | scope | us per call | launches per call |", "|---|---|---|---|---|"]
+    lines += ["", "| kernel | opcode | scope | source | us per call | launches per call |", "|---|---|---|---|---|---|"]
     for r in p.top_ops:
-        lines.append(f"| `{r['op']}` | {r['opcode']} | {r['scope']} | {r['us']:,.1f} | {r['count']:g} |")
+        lines.append(f"| `{r['op']}` | {r['opcode']} | {r['scope']} | `{r['source']}` | {r['us']:,.1f} | {r['count']:g} |")
     return "\n".join(lines) + "\n"

@@ -58,6 +58,7 @@ def test_summarise_hand_computed():
     assert p.launches_by_scope == {"a": 1.0, "a/b": 1.0, "other": 0.5}
     assert [r["op"] for r in p.top_ops] == ["dot.3", "add_fusion", "sort.2"]
     assert p.top_ops[1]["count"] == 1.0
+    assert p.top_ops[1]["source"] == "a/b/add"
     assert p.busy_fraction == pytest.approx(15.0 / 40.0)
     # on a GPU only the device's events count (the host's launch events do not)
     gpu = [{"ph": "M", "pid": 7, "name": "process_name", "args": {"name": "/device:GPU:0"}},

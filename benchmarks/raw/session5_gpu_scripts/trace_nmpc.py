@@ -1,0 +1,24 @@
+"""Session 17: kernel trace of bench_nmpc's timed receding-horizon step (fast configuration) at one batch size.
+
+Run from gpu_src with experiments/ on PYTHONPATH:  python3 trace_nmpc.py 4096 $OUT/nmpc_trace
+Writes nmpc_trace_<batch>.json / .md (endojax.kernel_profile: kernel time, launches, busy fraction, top kernels).
+"""
+import json, sys
+from pathlib import Path
+import jax
+import bench_nmpc as B
+from endojax import kernel_profile as kp
+
+batch, out = int(sys.argv[1]), Path(sys.argv[2])
+out.mkdir(parents=True, exist_ok=True)
+cfg = B.config_from_spec("fast")
+inst = B.make_instances(0, 200, cfg)
+f = B.step_fn(cfg)
+(x0, url, path), w = B.device_args(B.tile(inst, batch), cfg)
+args = (x0, url, path, B.cold_batch(cfg, batch), w)
+compiled = f.lower(*args).compile()
+p = kp.profile_compiled(compiled, args, scopes=[], calls=5, top=40)
+rec = {"device": B.device_name(), "batch": batch, "config": "fast", **p.to_json()}
+(out / f"nmpc_trace_{batch}.json").write_text(json.dumps(rec, indent=1))
+(out / f"nmpc_trace_{batch}.md").write_text(kp.markdown(p, f"Kernels of one fast NMPC step, {batch} solves, {rec['device']}"))
+print(json.dumps({k: v for k, v in rec.items() if k != "top_ops"}))
