@@ -152,6 +152,36 @@ def test_grid_sdf_agrees_near_wall():
     assert np.all(np.isfinite(g_far)) and g_far[0] > 0.9
 
 
+def _trilinear_np(values, origin, spacing, p):
+    """Reference for `sdf_grid`: trilinear interpolation corner by corner, in float64, plus the distance to the
+    box outside it."""
+    shape = np.array(values.shape)
+    g = (p - origin) / spacing
+    gc = np.clip(g, 0.0, shape - 1)
+    i0 = np.clip(np.floor(gc).astype(int), 0, shape - 2)
+    f = gc - i0
+    out = np.zeros(len(p))
+    for c in np.ndindex(2, 2, 2):
+        w = np.prod([f[:, k] if c[k] else 1 - f[:, k] for k in range(3)], axis=0)
+        out += w * values[i0[:, 0] + c[0], i0[:, 1] + c[1], i0[:, 2] + c[2]]
+    return out + np.linalg.norm(g - gc, axis=1) * spacing
+
+
+def test_grid_sdf_is_trilinear_interpolation_also_from_a_shared_bank_grid():
+    from endojax.anatomy.vessel import index_tree_shared_grid
+
+    bank = with_sdf_grid(arch_mod.make_bank(arch_mod.random_configs(3, seed=1)), spacing_mm=2.0)
+    lo, hi = bank.grid.origin_mm[0], bank.grid.origin_mm[0] + 2.0 * (np.array(bank.grid.values_mm.shape[1:]) - 1)
+    p = np.random.default_rng(0).uniform(np.asarray(lo) - 8.0, np.asarray(hi) + 8.0, size=(500, 3))  # some outside
+    for a in range(3):
+        want = _trilinear_np(np.asarray(bank.grid.values_mm[a], np.float64), np.asarray(bank.grid.origin_mm[a]),
+                             float(bank.grid.spacing_mm[a]), p)
+        shared = jax.jit(lambda q, a=a: sdf(index_tree_shared_grid(bank, a), q))(jnp.asarray(p, jnp.float32))
+        copied = jax.jit(lambda q, a=a: sdf(index_tree(bank, a), q))(jnp.asarray(p, jnp.float32))
+        np.testing.assert_allclose(np.asarray(shared), want, rtol=1e-5, atol=1e-4)
+        np.testing.assert_array_equal(np.asarray(shared), np.asarray(copied))
+
+
 def test_filleted_grid_samples_the_filleted_lumen():
     """`with_sdf_grid(fillet_mm=...)` keeps the environment's rounded ostia (`sdf_filleted`), not the plain union."""
     from endojax.anatomy.vessel import sdf_filleted

@@ -448,7 +448,17 @@ def sdf_grid(grid: SdfGrid, p: jax.Array) -> jax.Array:
     outside = jnp.where(d2 > 0.0, jnp.sqrt(jnp.where(d2 > 0.0, d2, 1.0)), 0.0) * grid.spacing_mm
     i0 = jnp.clip(jnp.floor(gc).astype(jnp.int32), 0, shape - 2)
     f = gc - i0
+    # The 8 corners of each query's cell as one (2, 2, 2) slice: one gather instead of eight (on the CPU the
+    # eight were a fifth of an env step; on a GPU each is a kernel launch per query round).
     v = grid.values_mm
+    lead = p.shape[:-1]
+    idx = i0.reshape(-1, 3)
+    if grid.bank_index is None:
+        cube = jax.vmap(lambda i: jax.lax.dynamic_slice(v, (i[0], i[1], i[2]), (2, 2, 2)))(idx)
+    else:
+        b = grid.bank_index
+        cube = jax.vmap(lambda i: jax.lax.dynamic_slice(v, (b, i[0], i[1], i[2]), (1, 2, 2, 2))[0])(idx)
+    cube = cube.reshape(lead + (2, 2, 2))
     acc = 0.0
     for dx in (0, 1):
         for dy in (0, 1):
@@ -458,9 +468,7 @@ def sdf_grid(grid: SdfGrid, p: jax.Array) -> jax.Array:
                     * (f[..., 1] if dy else 1 - f[..., 1])
                     * (f[..., 2] if dz else 1 - f[..., 2])
                 )
-                ix, iy, iz = i0[..., 0] + dx, i0[..., 1] + dy, i0[..., 2] + dz
-                corner = v[ix, iy, iz] if grid.bank_index is None else v[grid.bank_index, ix, iy, iz]
-                acc = acc + w * corner
+                acc = acc + w * cube[..., dx, dy, dz]
     return acc + outside
 
 
