@@ -15,7 +15,7 @@ cd gpu_src
 nvidia-smi --query-gpu=name,memory.total --format=csv | tee $OUT/r/gpu.txt
 S=$SECONDS
 /usr/bin/time -v timeout ${TMO:-550} python3 experiments/bench_train.py --preset gpu-arch --max-wall-s ${WALL:-450} \
-  --no-env-only --run-dir $ROOT/runs/arch --out $OUT/r > $OUT/r/bench_train.log 2>&1
+  --no-env-only --run-dir $ROOT/runs/arch --out $OUT/r ${TRAIN_ARGS:-} > $OUT/r/bench_train.log 2>&1  # TRAIN_ARGS: e.g. "--set num_envs=8192"
 echo "rc=$? $((SECONDS-S)) s"
 grep -v "^\s*$" $OUT/r/bench_train.log | grep -vE "^\s+(Page|Volunt|Invol|Swaps|File sys|Socket|Signals|Average|Exit|Minor|Major|Percent|System time|User time|Command)" | tail -14 | cut -c1-300
 cp $ROOT/runs/arch/metrics.jsonl $OUT/r/ 2>/dev/null
