@@ -147,10 +147,19 @@ def _qmul(u: jax.Array, v: jax.Array) -> jax.Array:
 
 
 def _qrot(v: jax.Array, q: jax.Array) -> jax.Array:
-    """Rotate (..., 3) vectors by (..., 4) unit quaternions."""
-    s, u = q[..., :1], q[..., 1:]
-    r = 2 * jnp.sum(u * v, -1, keepdims=True) * u + (s * s - jnp.sum(u * u, -1, keepdims=True)) * v
-    return r + 2 * s * jnp.cross(u, v)
+    """Rotate (..., 3) vectors by (..., 4) unit quaternions.
+
+    Written out per component: a `jnp.sum` over the 3-axis is a reduction, which ends an XLA fusion; in
+    `chain_kinematics`' scan body they were kernels of their own (on the CPU 6% fewer tree-pass kernels without).
+    """
+    s, ux, uy, uz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
+    uv = 2 * (ux * vx + uy * vy + uz * vz)
+    ss = s * s - (ux * ux + uy * uy + uz * uz)
+    s2 = 2 * s
+    return jnp.stack([uv * ux + ss * vx + s2 * (uy * vz - uz * vy),
+                      uv * uy + ss * vy + s2 * (uz * vx - ux * vz),
+                      uv * uz + ss * vz + s2 * (ux * vy - uy * vx)], axis=-1)
 
 
 def _qmat(q: jax.Array) -> jax.Array:
