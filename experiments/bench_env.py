@@ -8,6 +8,11 @@ markdown are rewritten after each one, so a run stopped by `--budget-s` or a tim
     python experiments/bench_env.py --out benchmarks/                                  # CPU defaults
     python experiments/bench_env.py --segments 20,10 --batches 1024,4096,8192 --budget-s 330 --out $OUT
     python experiments/bench_env.py --stress-env-steps 1000000 --batches 8192 --segments 20 --out $OUT
+    python experiments/bench_env.py --trace --batches 4096 --segments 10 --steps 2 --sdf tree,grid --out $OUT
+
+`--trace` runs the rollout under the JAX profiler and writes env_trace_<device>.json and .md: the kernel time and
+launches per call summed over the physics step's stages (`physics.PHYSICS_SCOPES`), the busy fraction (kernel time
+over wall time) and the top kernels (`endojax.kernel_profile`).
 
 `--stress-env-steps N` skips the throughput table and instead runs at least N random-action env steps (the
 first batch and segment count given), counting failures (non-finite state, or a capsule more than

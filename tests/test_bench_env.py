@@ -38,3 +38,17 @@ def test_call_totals_add_up_and_the_deepest_penetration_is_a_maximum(bench_env):
     assert rec["failures_by_episode_step"]["counts"] == [1, 1, 1]
     assert rec["failures_by_inserted_mm"]["counts"] == [3, 0]
     assert rec["failures_by_episode_step"]["edges"] == list(bench_env.STEP_EDGES)
+
+
+def test_trace_attributes_the_env_rollouts_kernels_to_every_physics_stage(bench_env):
+    """`bench_env.py --trace` on a 4-segment wire (1 env, 1 control step): the named scopes survive vmap, the
+    substep scan and jit, so each physics stage owns kernels, and the counts are per call of the program."""
+    from endojax.env.navigation import make_env
+    from endojax.sim.physics import PHYSICS_SCOPES
+
+    env = make_env(n_body=2, n_tip=2, sdf="grid", sdf_grid_spacing_mm=1.0)
+    p = bench_env.trace_profile(env, batch=1, steps=1, calls=1)
+    assert set(p.by_scope) == set(PHYSICS_SCOPES) | {"other"}
+    assert all(p.launches_by_scope[s] >= env.substeps for s in PHYSICS_SCOPES)  # each stage runs every substep
+    assert sum(p.launches_by_scope.values()) == p.kernels_per_call > 100 * env.substeps
+    assert p.wall_us > 0 and p.top_ops[0]["us"] >= p.top_ops[-1]["us"]
