@@ -8,8 +8,9 @@ scope and per instruction, per call, this is the measured breakdown of one fused
 stages compiled one by one, it sees the fusions XLA made across them. `busy_fraction` (kernel time over wall
 time) says whether the device computes or waits for launches: a latency-bound program has a low one.
 
-Times are microseconds per call of the program. The trace adds some overhead per kernel (on the CPU about a
-third in a test), so read shares, and wall times from an untraced run.
+Times are microseconds per call of the program. Tracing slows kernels (on the 2-core CPU the fast NMPC step's
+kernels summed to 2.2 ms traced against 1.4 ms of untraced wall; XLA:CPU also overlaps kernels on its threads),
+so read the shares, and wall times from the untraced calls (`wall_us`).
 """
 
 from __future__ import annotations
