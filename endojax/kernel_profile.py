@@ -44,11 +44,14 @@ class KernelProfile:
     calls: int  # traced calls
     wall_us: float  # median wall time of one untraced call
     kernel_us: float  # summed kernel time of one traced call
-    kernels_per_call: float
     by_scope: dict  # scope -> kernel us per call, largest first
     launches_by_scope: dict  # scope -> kernel launches per call
     top_ops: list  # [{"op", "opcode", "scope", "us", "count", "source"}] per call, largest first; source: the
     # last three components of the instruction's op_name (what JAX traced it from)
+
+    @property
+    def kernels_per_call(self) -> float:
+        return sum(self.launches_by_scope.values())
 
     @property
     def busy_fraction(self) -> float:
@@ -56,7 +59,8 @@ class KernelProfile:
         return self.kernel_us / self.wall_us if self.wall_us > 0 else float("nan")
 
     def to_json(self) -> dict:
-        return {**dataclasses.asdict(self), "busy_fraction": self.busy_fraction}
+        return {**dataclasses.asdict(self), "kernels_per_call": self.kernels_per_call,
+                "busy_fraction": self.busy_fraction}
 
 
 def hlo_instructions(hlo_text: str) -> dict[str, tuple[str, str]]:
@@ -95,7 +99,8 @@ def read_trace(trace_dir: str) -> list[dict]:
     files = sorted(glob.glob(f"{trace_dir}/**/*.trace.json.gz", recursive=True))
     if not files:
         raise RuntimeError(f"jax.profiler wrote no Perfetto trace under {trace_dir}")
-    data = json.load(gzip.open(files[-1]))
+    with gzip.open(files[-1]) as f:
+        data = json.load(f)
     return data["traceEvents"] if isinstance(data, dict) else data
 
 
@@ -134,11 +139,11 @@ def summarise(events: list[dict], hlo_text: str, calls: int, scopes: Sequence[st
         rows.append({"op": op, "opcode": opcode, "scope": sc, "us": t / calls, "count": count[op] / calls,
                      "source": "/".join(op_name.split("/")[-3:])})
     rows.sort(key=lambda r: -r["us"])
+    order = sorted(by_scope, key=lambda s: -by_scope[s])
     return KernelProfile(
         module=module, calls=calls, wall_us=wall_us, kernel_us=sum(us.values()) / calls,
-        kernels_per_call=sum(count.values()) / calls,
-        by_scope=dict(sorted(by_scope.items(), key=lambda kv: -kv[1])),
-        launches_by_scope={s: launches[s] for s in sorted(by_scope, key=lambda s: -by_scope[s])}, top_ops=rows[:top])
+        by_scope={s: by_scope[s] for s in order}, launches_by_scope={s: launches[s] for s in order},
+        top_ops=rows[:top])
 
 
 def profile_compiled(compiled: Any, args: Callable[[int], tuple] | tuple, scopes: Sequence[str], calls: int = 3,
