@@ -575,10 +575,11 @@ class _Consts(NamedTuple):
     pv_t: np.ndarray  # (H, 2 (H + 1)): [c] @ pv_t = [position @ c, velocity @ c]
     decay: np.ndarray  # (H + 1,)
     drift: np.ndarray  # (H + 1,)
-    pos1: np.ndarray  # (H, H) position rows of x_1..x_H
-    vel1: np.ndarray  # (H, H) velocity rows of x_1..x_H
-    head1: np.ndarray  # (H, H) heading rows of x_1..x_H
-    later: np.ndarray  # (H, H) [j, a] = j > a
+    # The Jacobian's constants, its columns in the controls' flat order [v_0, omega_0, v_1, ...] (2H):
+    pv1: np.ndarray  # (2H, H) position rows of x_1..x_H, then velocity rows
+    even: np.ndarray  # (H, 2H) [j, 2j] = 1: selects v_j
+    later_odd: np.ndarray  # (H, 2H) [j, 2a + 1] = j > a: theta_j's dependence on omega_a (times g dt)
+    head1_odd: np.ndarray  # (H, 2H) heading rows of x_1..x_H in the omega columns
 
 
 @functools.lru_cache(maxsize=None)
@@ -590,11 +591,18 @@ def _consts(horizon: int, dt_s: float, smoothing: float) -> _Consts:
         pv_t=np.concatenate([m.position.T, m.velocity.T], axis=1),
         decay=m.decay,
         drift=m.drift,
-        pos1=m.position[1:],
-        vel1=m.velocity[1:],
-        head1=m.heading[1:],
-        later=(idx[:, None] > idx[None, :]).astype(np.float64),
+        pv1=np.concatenate([m.position[1:], m.velocity[1:]], axis=0),
+        even=_in_columns(np.eye(horizon), 0),
+        later_odd=_in_columns((idx[:, None] > idx[None, :]).astype(np.float64), 1),
+        head1_odd=_in_columns(m.heading[1:], 1),
     )
+
+
+def _in_columns(a: np.ndarray, offset: int) -> np.ndarray:
+    """(n, H) -> (n, 2H) with a's columns at 2j + offset (0: the v columns, 1: omega), zeros elsewhere."""
+    out = np.zeros((a.shape[0], 2 * a.shape[1]))
+    out[:, offset::2] = a
+    return out
 
 
 def _rollout_many(k: _Consts, x0, v, w, gain):
@@ -669,30 +677,32 @@ def _gauss_newton(config, mats, d: _Data, u, mu, rho, rollout=None):
     recomputing them), else computed here.
 
     Controls are flattened as [v_0, omega_0, v_1, ...]. With c_j = v_j cos(theta_j), s_j = v_j
-    sin(theta_j), a position or velocity row block M of the rollout has Jacobians
-    d(M c)/dv = M diag(cos), d(M c)/domega = -dt M diag(s) L (and +dt M diag(c) L for the y rows),
-    L[j, a] = [j > a]. The rows of all five state components (weights 2 w) and of the d_C terms
-    (g_k depends on p_k only: (dg/dx_k) J_x[k] + (dg/dy_k) J_y[k]) form one Jacobian J, and the
-    model is one product ``J^T [W J | e]``: ``rho grad g grad g^T`` where the AL term is active and,
-    with the penalty capped at ``near_rho``, where it is near (d_C >= d_max / 2), so that the model
-    sees the wall before the tip reaches it; plus 2 (1 - lambda) R on the diagonal and a relative
-    Levenberg damping. ``metric``: absolute row sums of the (damped) Hessian, a diagonal majorant
-    (Gershgorin) for the projected-gradient (Cauchy) step. ``mats`` is unused (kept for the call form).
+    sin(theta_j), the x rows of the rollout are P c and the y rows P s (P the position or velocity
+    rows); d c_j / d v_j = cos(theta_j), d c_j / d omega_a = -g dt s_j [j > a], and likewise for s
+    with sin and +c. So the x rows' Jacobian is P C_x with C_x = diag(cos) E + g dt diag(-s) L (E, L
+    constants placing v_j and [j > a] in the flat control columns), the y rows' P C_y: one product
+    for all four position and velocity components, built in the flat column order (no interleaving
+    copy). The theta rows are constant (g times the heading rows). The rows of all five state
+    components (weights 2 w) and of the d_C terms (g_k depends on p_k only: (dg/dx_k) J_x[k] +
+    (dg/dy_k) J_y[k]) form one Jacobian J, and the model is one product ``J^T [W J | e]``:
+    ``rho grad g grad g^T`` where the AL term is active and, with the penalty capped at
+    ``near_rho``, where it is near (d_C >= d_max / 2), so that the model sees the wall before the tip
+    reaches it; plus 2 (1 - lambda) R on the diagonal and a relative Levenberg damping. ``metric``:
+    absolute row sums of the (damped) Hessian, a diagonal majorant (Gershgorin) for the
+    projected-gradient (Cauchy) step. ``mats`` is unused (kept for the call form).
     """
     del mats
     h, dt = config.horizon, config.dt_s
     dtype = u.dtype
     k = _consts(h, config.dt_s, config.smoothing)
-    v, w = u[:, 0], u[:, 1]
-    comps = [a[0] for a in _rollout_many(k, d.x0, v[None], w[None], d.gain)] if rollout is None else list(rollout)
+    v = u[:, 0]
+    comps = [a[0] for a in _rollout_many(k, d.x0, v[None], u[None, :, 1], d.gain)] if rollout is None else list(rollout)
     cos, sin = jnp.cos(comps[4][:-1]), jnp.sin(comps[4][:-1])
-    c, s = v * cos, v * sin
-    pos, vel = jnp.asarray(k.pos1, dtype), jnp.asarray(k.vel1, dtype)
-    # d/domega of the x, y, vx, vy rows: one product with the constant triangle.
-    aft = jnp.concatenate([pos * s, pos * c, vel * s, vel * c], axis=0) @ jnp.asarray(k.later, dtype)
-    jv = [pos * cos, pos * sin, vel * cos, vel * sin]
-    gdt = dt * d.gain  # d theta_j / d omega_a = g dt [a < j]
-    jw = [-gdt * aft[:h], gdt * aft[h : 2 * h], -gdt * aft[2 * h : 3 * h], gdt * aft[3 * h :]]
+    gdt = dt * d.gain
+    # (2 [x, y], H, 2H): C_x = diag(cos) E - g dt diag(v sin) L, C_y = diag(sin) E + g dt diag(v cos) L.
+    col = jnp.stack([cos, sin])[:, :, None] * jnp.asarray(k.even, dtype) + (
+        gdt * v * jnp.stack([-sin, cos]))[:, :, None] * jnp.asarray(k.later_odd, dtype)
+    jxy = jnp.einsum("ri,bic->brc", jnp.asarray(k.pv1, dtype), col)  # (2, 2H, 2H)
     # d_C rows at x_2..x_H: gradient of g in p at the nearest point of the centreline (envelope).
     d2, dx, dy = _segment_table(comps[0][2:], comps[1][2:], d.seg)
     first = jnp.arange(d2.shape[-1]) == jnp.argmin(d2, axis=-1)[:, None]  # one-hot, not a gather
@@ -702,18 +712,16 @@ def _gauss_newton(config, mats, d: _Data, u, mu, rho, rollout=None):
     ngx = scale * jnp.sum(jnp.where(first, dx, 0.0), axis=-1)
     ngy = scale * jnp.sum(jnp.where(first, dy, 0.0), axis=-1)
     g = _g_of_d2(d2m, dm)
-    jgv = ngx[:, None] * jv[0][1:] + ngy[:, None] * jv[1][1:]
-    jgw = ngx[:, None] * jw[0][1:] + ngy[:, None] * jw[1][1:]
+    jg = ngx[:, None] * jxy[0, 1:h] + ngy[:, None] * jxy[1, 1:h]  # (H - 1, 2H)
     z = mu + rho * g
     active = z > 0
     near = active | (g >= _G_NEAR)
     wn = jnp.where(near, jnp.where(active, rho, jnp.minimum(rho, config.near_rho)), 0.0)
-    zero = jnp.zeros((h, h), dtype)
-    jac_v = jnp.concatenate(jv + [zero, jgv], axis=0)  # (5H + H - 1, H)
-    jac_w = jnp.concatenate(jw + [d.gain * jnp.asarray(k.head1, dtype), jgw], axis=0)
-    jac = jnp.stack([jac_v, jac_w], axis=-1).reshape(-1, 2 * h)
-    err = jnp.stack([comps[i][1:] - d.x_ref[1:, i] for i in range(5)], axis=0)  # (5, H)
-    sw2 = 2.0 * d.sw.T  # (5, H)
+    # Rows x, vx, y, vy (jxy's order), theta, d_C.
+    jac = jnp.concatenate([jxy.reshape(4 * h, 2 * h), d.gain * jnp.asarray(k.head1_odd, dtype), jg], axis=0)
+    order = (0, 2, 1, 3, 4)
+    err = jnp.stack([comps[i][1:] - d.x_ref[1:, i] for i in order], axis=0)  # (5, H)
+    sw2 = 2.0 * jnp.stack([d.sw[:, i] for i in order])  # (5, H)
     wvec = jnp.concatenate([sw2.reshape(-1), wn])
     evec = jnp.concatenate([(sw2 * err).reshape(-1), jnp.where(active, z, 0.0)])
     both = jac.T @ jnp.concatenate([wvec[:, None] * jac, evec[:, None]], axis=1)  # (2H, 2H + 1)
