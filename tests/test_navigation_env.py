@@ -176,3 +176,30 @@ def test_bad_target_and_short_wire_refused():
         make_env(default_arch(), targets=("nope",), **WIRE)
     with pytest.raises(ValueError, match="shorter than the longest target path"):
         make_env(default_arch(), n_body=6, n_tip=4, length_mm=60.0)
+
+
+def test_start_randomisation_varies_the_pose_only_when_asked(tube_env):
+    """Start randomisation draws the rotation and extra insertion per reset key, within the ranges, and the
+    drives' references start there; the defaults keep the old reset (the pose key is folded out of the reset key,
+    not split from it)."""
+    env, reset, _ = tube_env
+    keys = jax.random.split(jax.random.PRNGKey(3), 32)
+    plain = jax.jit(jax.vmap(env.reset))(keys)
+    wide = make_env(tube_tree(), targets=("goal",), max_steps=30, j_tip=False, initial_insertion_mm=5.0,
+                    initial_rotation_range_rad=(-1.0, 2.0), initial_insertion_extra_mm=4.0, **TUBE_WIRE)
+    varied = jax.jit(jax.vmap(wide.reset))(keys)
+    q = np.asarray(varied.pipeline_state.qpos)
+    ins, rot = q[:, 0], q[:, 1]  # the slide then the hinge of the proximal body (sim/physics.py)
+    assert np.all((rot >= -1.0) & (rot <= 2.0)) and np.ptp(rot) > 2.0  # 32 draws cover most of the range
+    assert np.all((ins >= 5.0) & (ins <= 9.0)) and np.ptp(ins) > 2.5
+    np.testing.assert_allclose(np.asarray(varied.metrics["inserted_mm"]), ins, atol=1e-4)
+    assert wide.wire.drive == "hold"  # the position servos' references (activations) are the start pose
+    np.testing.assert_allclose(np.asarray(varied.pipeline_state.act), q[:, :2], atol=1e-6)
+    q0 = np.asarray(plain.pipeline_state.qpos)
+    assert np.all(q0[:, 0] == 5.0) and np.all(q0[:, 1] == 0.0)
+    # the rest of the reset (targets, randomisation keys) is the plain env's
+    for k in ("target", "stiffness_scale", "friction"):
+        np.testing.assert_array_equal(np.asarray(varied.info[k]), np.asarray(plain.info[k]))
+    np.testing.assert_array_equal(np.asarray(varied.info["rng"]), np.asarray(plain.info["rng"]))
+    with pytest.raises(ValueError, match="start randomisation"):
+        make_env(tube_tree(), targets=("goal",), initial_rotation_range_rad=(1.0, 0.0), **TUBE_WIRE)

@@ -80,6 +80,13 @@ class NavigationConfig:
       stiffness_scale_range: per-environment bending stiffness scale, uniform in [lo, hi].
       friction_range: per-environment wall friction coefficient, uniform in [lo, hi]; None keeps the wire's.
       action_noise_std: std of Gaussian noise on the executed action, as a fraction of the limits.
+      Start randomisation (off at the defaults; it varies the episodes without changing the dynamics):
+      initial_rotation_range_rad: the wire's rotation about its axis at reset [rad], uniform in [lo, hi]
+        (the J-tip's orientation; the rotation drive holds it until commanded). The observation has no
+        rotation encoder: in the frontal projection a J turned by +r and -r looks the same at reset (tip
+        x, y equal to 0.01 mm on the default arch), so a range symmetric about 0 is ambiguous to the policy.
+      initial_insertion_extra_mm: extra inserted length at reset [mm], uniform in [0, extra], on top of
+        initial_insertion_mm (which stays the retraction limit).
     """
 
     targets: tuple[str, ...] = ("lcca",)
@@ -104,6 +111,8 @@ class NavigationConfig:
     stiffness_scale_range: tuple[float, float] = (1.0, 1.0)
     friction_range: tuple[float, float] | None = None
     action_noise_std: float = 0.0
+    initial_rotation_range_rad: tuple[float, float] = (0.0, 0.0)
+    initial_insertion_extra_mm: float = 0.0
 
     @property
     def control_dt_s(self) -> float:
@@ -181,6 +190,10 @@ class NavigationEnv(Env):
         self.config = config
         if config.sdf not in ("grid", "tree"):
             raise ValueError(f'NavigationConfig.sdf={config.sdf!r}: use "grid" or "tree"')
+        lo, hi = config.initial_rotation_range_rad
+        if not lo <= hi or config.initial_insertion_extra_mm < 0:
+            raise ValueError(f"start randomisation: initial_rotation_range_rad={config.initial_rotation_range_rad} "
+                             f"needs lo <= hi, initial_insertion_extra_mm={config.initial_insertion_extra_mm} >= 0")
         if config.sdf == "grid" and vessel_tree.grid is None:
             vessel_tree = vessel.with_sdf_grid(vessel_tree, config.sdf_grid_spacing_mm,
                                                fillet_mm=config.ostium_fillet_mm)
@@ -193,7 +206,7 @@ class NavigationEnv(Env):
         self.frame_s = self.substeps * self.wire.timestep_s  # one control step as simulated [s]
         first = vessel.index_tree(vessel_tree, 0) if self.banked else vessel_tree
         max_path = float(jnp.max(vessel_tree.target_path_len_mm))
-        if self.wire.length_mm < max_path + config.initial_insertion_mm:
+        if self.wire.length_mm < max_path + config.initial_insertion_mm + config.initial_insertion_extra_mm:
             raise ValueError(f"wire length {self.wire.length_mm} mm is shorter than the longest target path "
                              f"({max_path:.0f} mm): use a longer GuidewireConfig.length_mm")
         self.physics = physics_lib.make_physics(
@@ -304,7 +317,7 @@ class NavigationEnv(Env):
         }
         m, tree = self._model(info)
         sdf_fn = self.sdf_fn(tree)
-        data = self.physics.init(m, inserted_mm=cfg.initial_insertion_mm)
+        data = self.physics.init(m, *self._start_pose(rng))
         wire = self.physics.readout(m, data, sdf_fn)
         origin = projection.project(tree.insertion_point_mm, self.rot)
         track2d = projection.project(wire.tracking_mm, self.rot)
@@ -334,6 +347,15 @@ class NavigationEnv(Env):
             "inserted_mm": jnp.asarray(wire.inserted_mm), "boundary_violation": zero,
         }
         return State(pipeline_state=data, obs=obs, reward=zero, done=zero, metrics=metrics, info=info)
+
+    def _start_pose(self, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(inserted length [mm], rotation [rad]) at reset. Its key is folded out of the reset key, not split
+        from it, so that configs without start randomisation keep their reset streams bit for bit."""
+        cfg = self.config
+        k_ins, k_rot = jax.random.split(jax.random.fold_in(rng, 0x5747))
+        lo, hi = cfg.initial_rotation_range_rad
+        inserted = cfg.initial_insertion_mm + cfg.initial_insertion_extra_mm * jax.random.uniform(k_ins, ())
+        return inserted, jax.random.uniform(k_rot, (), minval=lo, maxval=hi)
 
     def step(self, state: State, action: jax.Array) -> State:
         cfg = self.config
