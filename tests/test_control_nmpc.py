@@ -484,3 +484,42 @@ def test_every_matrix_product_of_a_solve_is_traced_at_full_precision():
         assert dots, name
         low = [line.strip()[:160] for line in dots if "precision = [HIGHEST, HIGHEST]" not in line]
         assert not low, f"{name}: {len(low)} of {len(dots)} products below full precision, e.g. {low[0]}"
+
+
+def test_conjugate_gradient_newton_step():
+    """linear_solve="cg": the CG helper converges to the solve (A-norm error non-increasing, as CG's is), and a
+    fast receding-horizon run with it keeps the constraints exact and ends near the Cholesky run's costs."""
+    rng = np.random.default_rng(7)
+    q, _ = np.linalg.qr(rng.normal(size=(40, 40)))
+    a = q @ np.diag(np.linspace(1.0, 20.0, 40)) @ q.T  # condition number 20
+    b = rng.normal(size=40)
+    exact = np.linalg.solve(a, b)
+    errs = []
+    for k in (1, 2, 4, 8, 16, 40):
+        e = np.asarray(nmpc._conjugate_gradients(jnp.asarray(a), jnp.asarray(b), k)) - exact
+        errs.append(float(e @ a @ e))
+    assert all(e1 <= e0 * (1 + 1e-9) for e0, e1 in zip(errs, errs[1:]))
+    assert errs[-1] <= 1e-12 * errs[0] and errs[2] < 0.5 * errs[0]
+    with pytest.raises(ValueError, match="linear_solve"):
+        nmpc.NMPCConfig.fast(linear_solve="qr")
+    n = 8
+    paths = _arc_paths(np.random.default_rng(5), n)
+    x_start = jnp.asarray(_on_path_states(np.random.default_rng(6), paths))
+    u_rl = jnp.asarray(np.random.default_rng(8).uniform([-45.0, -4.0], [45.0, 4.0], (n, 2)))
+    costs = {}
+    for solver in ("cholesky", "cg"):
+        cfg = nmpc.NMPCConfig.fast(linear_solve=solver)
+        x, warm, total = x_start, _cold(cfg, n), 0.0
+        for _ in range(4):
+            sol, _ = _solve(cfg, x, u_rl, jnp.asarray(paths), warm=warm)
+            u = np.asarray(sol.u)
+            assert np.all(u >= cfg.u_min - 1e-9) and np.all(u <= cfg.u_max + 1e-9)
+            assert (np.abs(u[..., 1]) - cfg.kappa_max_rad_mm * (np.abs(u[..., 0]) + cfg.eps_mm_s)).max() <= 1e-9
+            assert float(np.max(sol.d_violation_mm)) <= cfg.d_max_mm * 1e-3
+            total = total + np.asarray(sol.cost)
+            x = K.step(x, sol.u[:, 0], cfg.dt_s, cfg.smoothing)
+            warm = jax.vmap(nmpc.shift)(sol)
+        costs[solver] = total
+    ratio = costs["cg"] / costs["cholesky"]
+    print("cg / cholesky summed costs per instance:", np.round(ratio, 4))
+    assert np.median(ratio) <= 1.05 and ratio.max() <= 1.5

@@ -125,7 +125,10 @@ class NMPCConfig:
     near_rho: float = 10.0  # penalty curvature counted for inactive but near d_C terms
     damping: float = 1e-4  # Levenberg term on the Gauss-Newton diagonal (relative)
     keep_starts: int = 0  # > 0: only this many starts (the best) continue after the homotopy rounds
-    linear_solve: str = "cholesky"  # Newton system: "cholesky" or "lu" (jnp.linalg.solve)
+    # The Newton system: "cholesky", "lu" (jnp.linalg.solve) or "cg" (cg_iterations of Jacobi-preconditioned
+    # conjugate gradients: batched products only, no factorisation; an inexact step, for GPUs, docs/nmpc.md).
+    linear_solve: str = "cholesky"
+    cg_iterations: int = 12
     # The model's start state in `refine`: "tip" (the tip state as given: the method) or "lumen" (heading and
     # velocity along the centreline at the tip, kinematic.lumen_aligned_state); `solve` takes x0 as given.
     tip_heading: str = "tip"
@@ -179,6 +182,10 @@ class NMPCConfig:
                 bad("starts", self.starts, f"unknown start {name!r}; choose from {START_NAMES}")
         if self.tip_heading not in ("tip", "lumen"):
             bad("tip_heading", self.tip_heading, "choose 'tip' or 'lumen'")
+        if self.linear_solve not in ("cholesky", "lu", "cg"):
+            bad("linear_solve", self.linear_solve, "choose 'cholesky', 'lu' or 'cg'")
+        if int(self.cg_iterations) < 1:
+            bad("cg_iterations", self.cg_iterations, "need an integer >= 1")
         if self.method not in ("newton", "fista"):
             bad("method", self.method, "choose 'newton' or 'fista'")
         if not all(0.0 < t < 1.0 for t in self.fallback_scales):
@@ -780,6 +787,29 @@ def _active_projector(config, u, eps, lo, hi):
     return jnp.stack([jnp.stack([p_vv, p_vw], -1), jnp.stack([p_vw, p_ww], -1)], -2)
 
 
+def _conjugate_gradients(a: jax.Array, b: jax.Array, iterations: int) -> jax.Array:
+    """x ~ a^-1 b for a symmetric positive definite (n, n) a and (n,) b: `iterations` of conjugate gradients from
+    x = 0, preconditioned by diag(a). Unrolled (few, small products); an exhausted residual stops the updates."""
+    dinv = 1.0 / jnp.diagonal(a)
+    x = jnp.zeros_like(b)
+    r = b
+    z = dinv * r
+    p = z
+    rz = r @ z
+    tiny = jnp.finfo(b.dtype).tiny
+    for _ in range(iterations):
+        ap = a @ p
+        pap = p @ ap
+        alpha = jnp.where(pap > tiny, rz / jnp.maximum(pap, tiny), 0.0)
+        x = x + alpha * p
+        r = r - alpha * ap
+        z = dinv * r
+        rz_next = r @ z
+        p = z + jnp.where(rz > tiny, rz_next / jnp.maximum(rz, tiny), 0.0) * p
+        rz = rz_next
+    return x
+
+
 def _newton_step(config, k: _Consts, d: _Data, u, mu, rho, eps, lo, hi, g_limit=None, rollout=None):
     """One projected Gauss-Newton iteration (see :func:`_run_newton`).
 
@@ -813,6 +843,8 @@ def _newton_step(config, k: _Consts, d: _Data, u, mu, rho, eps, lo, hi, g_limit=
     rhs = -(p_big @ g_c)
     if config.linear_solve == "cholesky":
         step = jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(a), True), rhs).reshape(h, 2)
+    elif config.linear_solve == "cg":
+        step = _conjugate_gradients(a, rhs, int(config.cg_iterations)).reshape(h, 2)
     else:
         step = jnp.linalg.solve(a, rhs).reshape(h, 2)
     # Newton candidates from the Cauchy point and shorter projected-gradient steps (a safeguard where
