@@ -2,7 +2,7 @@
 # Session 19 (2026-12-15): issue 5 on the GPU, the Newton system's linear solve. On a CPU, 12 Jacobi-preconditioned
 # CG iterations (linear_solve="cg": batched products only, no cuSOLVER/cuBLAS factorisation) kept the fast
 # configuration's warm p95 gap (3.65e-2 against Cholesky's 3.92e-2) and were 13% faster per solve in batches of 64.
-# Here: fast with cholesky / cg 12 / cg 6 / lu at 1024 and 4096 (cold gap against the CPU's IPOPT reference, 10
+# Here: fast with cholesky / cg 12 / lu at 1024 and 4096 (cold gap against the CPU's IPOPT reference, 10
 # warm sequences), kernel traces of cholesky and cg 12 at 4096, and both again with command buffers (CUDA graphs,
 # also for while loops and conditionals). Needs gpu_src (HEAD + these scripts), carry [.whl]; ~250-350 s.
 set -u
@@ -15,8 +15,8 @@ mkdir -p $OUT/nmpc $OUT/trace
 cd gpu_src
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee $OUT/gpu.txt
 S=$SECONDS
-XLA_FLAGS="$BASE" timeout ${T1:-220} python3 experiments/bench_nmpc.py $REF --batches 1024,4096 --sequences 10 \
-  --configs fast,fast:linear_solve=cg,fast:linear_solve=cg:cg_iterations=6,fast:linear_solve=lu --out $OUT/nmpc/base \
+XLA_FLAGS="$BASE" timeout ${T1:-180} python3 experiments/bench_nmpc.py $REF --batches 1024,4096 --sequences 10 \
+  --configs fast,fast:linear_solve=cg,fast:linear_solve=lu --out $OUT/nmpc/base \
   > $OUT/nmpc/base.log 2>&1
 echo "nmpc base rc=$? $((SECONDS-S)) s"; grep -E "^\[|batch" $OUT/nmpc/base.log | grep -E "cold: cost|warm sequences: viol|batch" | cut -c1-170
 for spec in fast fast:linear_solve=cg; do
