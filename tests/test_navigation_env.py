@@ -182,7 +182,7 @@ def test_start_randomisation_varies_the_pose_only_when_asked(tube_env):
     """Start randomisation draws the rotation and extra insertion per reset key, within the ranges, and the
     drives' references start there; the defaults keep the old reset (the pose key is folded out of the reset key,
     not split from it)."""
-    env, reset, _ = tube_env
+    env = tube_env[0]
     keys = jax.random.split(jax.random.PRNGKey(3), 32)
     plain = jax.jit(jax.vmap(env.reset))(keys)
     wide = make_env(tube_tree(), targets=("goal",), max_steps=30, j_tip=False, initial_insertion_mm=5.0,

@@ -789,7 +789,8 @@ def _active_projector(config, u, eps, lo, hi):
 
 def _conjugate_gradients(a: jax.Array, b: jax.Array, iterations: int) -> jax.Array:
     """x ~ a^-1 b for a symmetric positive definite (n, n) a and (n,) b: `iterations` of conjugate gradients from
-    x = 0, preconditioned by diag(a). Unrolled (few, small products); an exhausted residual stops the updates."""
+    x = 0, preconditioned by diag(a). Unrolled (few, small products; jax.scipy.sparse.linalg.cg would be a while
+    loop with a tolerance test, where the solver wants fixed work); an exhausted residual stops the updates."""
     dinv = 1.0 / jnp.diagonal(a)
     x = jnp.zeros_like(b)
     r = b
