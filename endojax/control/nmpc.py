@@ -843,7 +843,8 @@ def _newton_step(config, k: _Consts, d: _Data, u, mu, rho, eps, lo, hi, g_limit=
     a = p_big @ hess @ p_big + (jnp.eye(2 * h, dtype=dtype) - p_big)
     rhs = -(p_big @ g_c)
     if config.linear_solve == "cholesky":
-        step = jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(a), True), rhs).reshape(h, 2)
+        # a is symmetric by construction: no symmetrising pass (jnp.linalg.cholesky's (a + a^T) / 2).
+        step = jax.scipy.linalg.cho_solve((jax.lax.linalg.cholesky(a, symmetrize_input=False), True), rhs).reshape(h, 2)
     elif config.linear_solve == "cg":
         step = _conjugate_gradients(a, rhs, int(config.cg_iterations)).reshape(h, 2)
     else:
