@@ -843,7 +843,8 @@ def _newton_step(config, k: _Consts, d: _Data, u, mu, rho, eps, lo, hi, g_limit=
     a = p_big @ hess @ p_big + (jnp.eye(2 * h, dtype=dtype) - p_big)
     rhs = -(p_big @ g_c)
     if config.linear_solve == "cholesky":
-        # a is symmetric by construction: no symmetrising pass (jnp.linalg.cholesky's (a + a^T) / 2).
+        # a is symmetric up to rounding and the factorisation reads its lower triangle: no symmetrising
+        # pass (jnp.linalg.cholesky forms (a + a^T) / 2 first, one more kernel per iteration).
         step = jax.scipy.linalg.cho_solve((jax.lax.linalg.cholesky(a, symmetrize_input=False), True), rhs).reshape(h, 2)
     elif config.linear_solve == "cg":
         step = _conjugate_gradients(a, rhs, int(config.cg_iterations)).reshape(h, 2)
