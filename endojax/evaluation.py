@@ -481,8 +481,18 @@ def _run_chunks(chunk, state, folders: list, env_infos: list, config, offset: fl
              "wall_clock_s": time.perf_counter() - t0, "summary": None} for p in paths]
 
 
+def make_targets_train(env, config, targets):
+    """`agents.seeds.make_variant_train` with one member per target: member m's environments draw
+    only targets[m] (`NavigationEnv.with_target_ids`). Build it once to call
+    `train_targets_with_budget(..., trainer=)` several times in one process."""
+    from endojax.agents.seeds import make_variant_train
+
+    ids = env.target_ids_of(tuple(targets))[:, None]  # (M, 1)
+    return make_variant_train(env, config, lambda e, a: e.with_target_ids(a), ids)
+
+
 def train_targets_with_budget(env, config, run_dir: str | Path, targets, *, budget_s: Optional[float] = None,
-                              env_name: Optional[str] = None) -> dict:
+                              env_name: Optional[str] = None, trainer=None) -> dict:
     """One policy per target, trained together as one vmapped program, into run_dir/<target>/.
 
     `agents.seeds.make_variant_train` with `env.with_target_ids`: member t draws only target t; every
@@ -490,12 +500,22 @@ def train_targets_with_budget(env, config, run_dir: str | Path, targets, *, budg
     metrics.jsonl; `load_policy_params` and `export_policy` work on it), named by target.
     Resumes from the newest checkpoint every target has; time-boxed as train_with_budget
     (trainer_eval=False: no trainer evaluation). Returns {target: train_with_budget's dict}.
+    trainer: `make_targets_train(env, config, targets)` (total_env_steps may differ), built once
+    for several calls in one process: they then trace and compile once (a second build in the same
+    process traces anew and misses the compilation cache, as JAX numbers the inner functions of a
+    second trace differently).
     """
     from endojax.agents import checkpoint as ckpt
-    from endojax.agents.seeds import common_checkpoints, make_variant_train, restore_members
+    from endojax.agents.seeds import common_checkpoints, restore_members
     from endojax.agents.train import describe_env
 
     targets = tuple(targets)
+    if trainer is not None and (
+            trainer.trainer.env is not env or trainer.variant_args is None
+            or trainer.config.replace(total_env_steps=config.total_env_steps) != config
+            or not np.array_equal(np.asarray(trainer.variant_args), env.target_ids_of(targets)[:, None])):
+        raise ValueError("train_targets_with_budget(trainer=...): the trainer was built for another env, "
+                         "config or set of targets.")
     run_dir = Path(run_dir)
     folders = [run_dir / t for t in targets]
     infos = [describe_env(env, f"{env_name or type(env).__name__} [{t}]") for t in targets]
@@ -512,8 +532,7 @@ def train_targets_with_budget(env, config, run_dir: str | Path, targets, *, budg
             return {t: {"finished": True, "env_steps": int(m["env_steps"]), "checkpoint": str(h),
                         "wall_clock_s": 0.0, "summary": None} for t, m, h in zip(targets, manifests, held)}
     t0 = time.perf_counter()
-    ids = env.target_ids_of(targets)[:, None]  # (M, 1): member m draws target m only
-    st = make_variant_train(env, config, lambda e, a: e.with_target_ids(a), ids)
+    st = trainer or make_targets_train(env, config, targets)
     state = st.init()
     offset = 0.0
     if held[0] is not None:

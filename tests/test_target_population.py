@@ -2,7 +2,8 @@
 `agents.seeds.make_variant_train` and `NavigationEnv.with_target_ids`): each member's environments
 draw only its target, each target gets a standard run folder, and a second call resumes them.
 
-On the quick experiment env (7-segment wire) with two targets, two chunks and then a third.
+On the quick experiment env (7-segment wire) with two targets, two chunks and then a third, every
+call with one trainer (`make_targets_train`: traced and compiled once).
 """
 
 import json
@@ -34,8 +35,14 @@ def _leaves(folder):
 def test_each_target_trains_its_own_policy_and_resumes(quick, tmp_path):
     env, config = quick
     chunk = config.env_steps_per_chunk
-    first = E.train_targets_with_budget(env, config.replace(total_env_steps=2 * chunk), tmp_path, TARGETS,
-                                        env_name=NAME)
+    trainer = E.make_targets_train(env, config, TARGETS)
+    run = lambda n: E.train_targets_with_budget(env, config.replace(total_env_steps=n * chunk), tmp_path, TARGETS,
+                                                env_name=NAME, trainer=trainer)
+    with pytest.raises(ValueError, match="another env, config or set of targets"):
+        E.train_targets_with_budget(env, config, tmp_path, TARGETS[::-1], trainer=trainer)
+    with pytest.raises(ValueError, match="another env, config or set of targets"):
+        E.train_targets_with_budget(env, config.replace(gamma=0.9), tmp_path, TARGETS, trainer=trainer)
+    first = run(2)
     assert set(first) == set(TARGETS)
     assert all(r["finished"] and r["env_steps"] == 2 * chunk for r in first.values())
     ids = np.asarray(env.target_ids_of(TARGETS))
@@ -54,11 +61,8 @@ def test_each_target_trains_its_own_policy_and_resumes(quick, tmp_path):
     assert params and any(not np.array_equal(states["bct"][k], states["lsa"][k]) for k in params)
 
     # finished runs are left alone; a larger total resumes both from their checkpoints
-    again = E.train_targets_with_budget(env, config.replace(total_env_steps=2 * chunk), tmp_path, TARGETS,
-                                        env_name=NAME)
-    assert all(r["wall_clock_s"] == 0.0 for r in again.values())
-    more = E.train_targets_with_budget(env, config.replace(total_env_steps=3 * chunk), tmp_path, TARGETS,
-                                       env_name=NAME)
+    assert all(r["wall_clock_s"] == 0.0 for r in run(2).values())
+    more = run(3)
     assert all(r["env_steps"] == 3 * chunk for r in more.values())
     for t in TARGETS:
         recs = [json.loads(x) for x in (tmp_path / t / "metrics.jsonl").read_text().splitlines()]
@@ -70,6 +74,5 @@ def test_each_target_trains_its_own_policy_and_resumes(quick, tmp_path):
     for p in ckpt.list_checkpoints(tmp_path / "lsa"):
         shutil.rmtree(p)
     with pytest.raises(ckpt.CheckpointError, match=r"\['lsa'\] have no checkpoint"):
-        E.train_targets_with_budget(env, config.replace(total_env_steps=4 * chunk), tmp_path, TARGETS,
-                                    env_name=NAME)
+        run(4)
 

@@ -80,6 +80,7 @@ class SeedTrainer:
     init() -> TrainState with leading axis S (seed s from `jax.random.PRNGKey(s)`, as `train`).
     chunk(state) -> (state, metrics (S,) each): one chunk of every seed (donates state).
     evaluate(state, random_policy=False) -> per-episode arrays (S, eval_episodes).
+    variant_args: `make_variant_train`'s per-member rows (M, ...) (None for a seed population).
     """
 
     trainer: Trainer
@@ -87,6 +88,7 @@ class SeedTrainer:
     init: Callable
     chunk: Callable
     evaluate: Callable
+    variant_args: Optional[jax.Array] = None
 
     @property
     def config(self) -> TrainConfig:
@@ -168,6 +170,7 @@ def make_variant_train(env: Env, config: TrainConfig, variant: Callable[[Env, ja
         init=jax.jit(lambda: jax.vmap(lambda k, a: member(a).init(k))(keys, args)),
         chunk=jax.jit(lambda state: jax.vmap(lambda s, a: member(a).chunk(s))(state, args), donate_argnums=0),
         evaluate=lambda state, random_policy=False: jit_evaluate(state, jnp.asarray(random_policy)),
+        variant_args=args,
     )
 
 
