@@ -196,10 +196,13 @@ def test_keep_starts_prunes_after_the_homotopy_rounds():
     assert d.max() <= cfg.d_max_mm * (1 + 1e-3)
 
 
+@pytest.mark.parametrize("model", ["jacobian", "structured"])
 @pytest.mark.parametrize("gain", [1.0, -0.3])  # the method's heading model, and a J-tip's (rotation turns it back)
-def test_gauss_newton_model_matches_the_residual_jacobian(gain):
-    # The structured O(H^2) model equals J^T J (+ the AL rows) built from jax.jacfwd of the residuals.
-    cfg = SMALL
+def test_gauss_newton_model_matches_the_residual_jacobian(gain, model):
+    # Both O(H^2) models equal J^T J (+ the AL rows) built from jax.jacfwd of the residuals.
+    cfg = SMALL.replace(gauss_newton=model)
+    with pytest.raises(ValueError, match="gauss_newton"):
+        SMALL.replace(gauss_newton="exact")
     h = cfg.horizon
     rng = np.random.default_rng(5)
     path = jnp.asarray(_arc_paths(rng, 1)[0])

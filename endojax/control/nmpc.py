@@ -129,6 +129,11 @@ class NMPCConfig:
     # conjugate gradients: batched products only, no factorisation; an inexact step, for GPUs, docs/nmpc.md).
     linear_solve: str = "cholesky"
     cg_iterations: int = 12
+    # The Gauss-Newton model J^T W J: "jacobian" (form J, one product) or "structured" (P^T diag(w) P in the
+    # (v cos, v sin) coordinates, then the chain rule: a quarter of the flops, more kernels). On the 2-core Xeon
+    # "structured" was 10-13% slower (session 20); on an H100 the Jacobian's products are ~40% of a 4096-solve
+    # step (session 21's kernel trace), so it is there to be measured on GPUs (docs/nmpc.md).
+    gauss_newton: str = "jacobian"
     # The model's start state in `refine`: "tip" (the tip state as given: the method) or "lumen" (heading and
     # velocity along the centreline at the tip, kinematic.lumen_aligned_state); `solve` takes x0 as given.
     tip_heading: str = "tip"
@@ -184,6 +189,8 @@ class NMPCConfig:
             bad("tip_heading", self.tip_heading, "choose 'tip' or 'lumen'")
         if self.linear_solve not in ("cholesky", "lu", "cg"):
             bad("linear_solve", self.linear_solve, "choose 'cholesky', 'lu' or 'cg'")
+        if self.gauss_newton not in ("jacobian", "structured"):
+            bad("gauss_newton", self.gauss_newton, "choose 'jacobian' or 'structured'")
         if int(self.cg_iterations) < 1:
             bad("cg_iterations", self.cg_iterations, "need an integer >= 1")
         if self.method not in ("newton", "fista"):
@@ -587,12 +594,17 @@ class _Consts(NamedTuple):
     even: np.ndarray  # (H, 2H) [j, 2j] = 1: selects v_j
     later_odd: np.ndarray  # (H, 2H) [j, 2a + 1] = j > a: theta_j's dependence on omega_a (times g dt)
     head1_odd: np.ndarray  # (H, 2H) heading rows of x_1..x_H in the omega columns
+    # The structured model's (gauss_newton="structured"):
+    lower: np.ndarray  # (H, H) [j, a] = j > a
+    head1: np.ndarray  # (H, H) heading rows of x_1..x_H
+    lower_head1_t: np.ndarray  # (H, 2H) [lower^T | head1^T]
 
 
 @functools.lru_cache(maxsize=None)
 def _consts(horizon: int, dt_s: float, smoothing: float) -> _Consts:
     m = kinematic.rollout_matrices(horizon, dt_s, smoothing)
     idx = np.arange(horizon)
+    lower = (idx[:, None] > idx[None, :]).astype(np.float64)
     return _Consts(
         heading_t=m.heading.T.copy(),
         pv_t=np.concatenate([m.position.T, m.velocity.T], axis=1),
@@ -600,8 +612,11 @@ def _consts(horizon: int, dt_s: float, smoothing: float) -> _Consts:
         drift=m.drift,
         pv1=np.concatenate([m.position[1:], m.velocity[1:]], axis=0),
         even=_in_columns(np.eye(horizon), 0),
-        later_odd=_in_columns((idx[:, None] > idx[None, :]).astype(np.float64), 1),
+        later_odd=_in_columns(lower, 1),
         head1_odd=_in_columns(m.heading[1:], 1),
+        lower=lower,
+        head1=m.heading[1:].copy(),
+        lower_head1_t=np.concatenate([lower.T, m.heading[1:].T], axis=1),
     )
 
 
@@ -706,10 +721,6 @@ def _gauss_newton(config, mats, d: _Data, u, mu, rho, rollout=None):
     comps = [a[0] for a in _rollout_many(k, d.x0, v[None], u[None, :, 1], d.gain)] if rollout is None else list(rollout)
     cos, sin = jnp.cos(comps[4][:-1]), jnp.sin(comps[4][:-1])
     gdt = dt * d.gain
-    # (2 [x, y], H, 2H): C_x = diag(cos) E - g dt diag(v sin) L, C_y = diag(sin) E + g dt diag(v cos) L.
-    col = jnp.stack([cos, sin])[:, :, None] * jnp.asarray(k.even, dtype) + (
-        gdt * v * jnp.stack([-sin, cos]))[:, :, None] * jnp.asarray(k.later_odd, dtype)
-    jxy = jnp.einsum("ri,bic->brc", jnp.asarray(k.pv1, dtype), col)  # (2, 2H, 2H)
     # d_C rows at x_2..x_H: gradient of g in p at the nearest point of the centreline (envelope).
     d2, dx, dy = _segment_table(comps[0][2:], comps[1][2:], d.seg)
     first = jnp.arange(d2.shape[-1]) == jnp.argmin(d2, axis=-1)[:, None]  # one-hot, not a gather
@@ -719,26 +730,83 @@ def _gauss_newton(config, mats, d: _Data, u, mu, rho, rollout=None):
     ngx = scale * jnp.sum(jnp.where(first, dx, 0.0), axis=-1)
     ngy = scale * jnp.sum(jnp.where(first, dy, 0.0), axis=-1)
     g = _g_of_d2(d2m, dm)
-    jg = ngx[:, None] * jxy[0, 1:h] + ngy[:, None] * jxy[1, 1:h]  # (H - 1, 2H)
     z = mu + rho * g
     active = z > 0
     near = active | (g >= _G_NEAR)
     wn = jnp.where(near, jnp.where(active, rho, jnp.minimum(rho, config.near_rho)), 0.0)
-    # Rows x, vx, y, vy (jxy's order), theta, d_C.
-    jac = jnp.concatenate([jxy.reshape(4 * h, 2 * h), d.gain * jnp.asarray(k.head1_odd, dtype), jg], axis=0)
-    order = (0, 2, 1, 3, 4)
-    err = jnp.stack([comps[i][1:] - d.x_ref[1:, i] for i in order], axis=0)  # (5, H)
-    sw2 = 2.0 * jnp.stack([d.sw[:, i] for i in order])  # (5, H)
-    wvec = jnp.concatenate([sw2.reshape(-1), wn])
-    evec = jnp.concatenate([(sw2 * err).reshape(-1), jnp.where(active, z, 0.0)])
-    both = jac.T @ jnp.concatenate([wvec[:, None] * jac, evec[:, None]], axis=1)  # (2H, 2H + 1)
+    ez = jnp.where(active, z, 0.0)
+    err = [comps[i][1:] - d.x_ref[1:, i] for i in range(5)]  # (H,) each: px, py, vx, vy, theta
+    sw2 = 2.0 * d.sw  # (H, 5)
     rdiag = jnp.broadcast_to(2.0 * d.rw, (h, 2)).reshape(-1)
-    grad = both[:, -1] + rdiag * (u - d.u_rl).reshape(-1)
-    diag = jnp.sum(wvec[:, None] * jac * jac, axis=0) + rdiag  # the diagonal, without a gather
+    if config.gauss_newton == "jacobian":
+        # (2 [x, y], H, 2H): C_x = diag(cos) E - g dt diag(v sin) L, C_y = diag(sin) E + g dt diag(v cos) L.
+        col = jnp.stack([cos, sin])[:, :, None] * jnp.asarray(k.even, dtype) + (
+            gdt * v * jnp.stack([-sin, cos]))[:, :, None] * jnp.asarray(k.later_odd, dtype)
+        jxy = jnp.einsum("ri,bic->brc", jnp.asarray(k.pv1, dtype), col)  # (2, 2H, 2H)
+        jg = ngx[:, None] * jxy[0, 1:h] + ngy[:, None] * jxy[1, 1:h]  # (H - 1, 2H)
+        # Rows x, vx, y, vy (jxy's order), theta, d_C.
+        jac = jnp.concatenate([jxy.reshape(4 * h, 2 * h), d.gain * jnp.asarray(k.head1_odd, dtype), jg], axis=0)
+        order = (0, 2, 1, 3, 4)
+        wvec = jnp.concatenate([jnp.stack([sw2[:, i] for i in order]).reshape(-1), wn])
+        evec = jnp.concatenate([jnp.stack([sw2[:, i] * err[i] for i in order]).reshape(-1), ez])
+        both = jac.T @ jnp.concatenate([wvec[:, None] * jac, evec[:, None]], axis=1)  # (2H, 2H + 1)
+        hess0, grad0 = both[:, :-1], both[:, -1]
+        diag = jnp.sum(wvec[:, None] * jac * jac, axis=0) + rdiag  # the diagonal, without a gather
+    else:
+        hess0, grad0 = _structured_model(k, d, v, cos, sin, gdt, ngx, ngy, wn, ez, err, sw2, dtype)
+        diag = jnp.sum(hess0 * jnp.eye(2 * h, dtype=dtype), axis=1) + rdiag
+    grad = grad0 + rdiag * (u - d.u_rl).reshape(-1)
     eye = jnp.eye(2 * h, dtype=dtype)
-    hess = both[:, :-1] + eye * (rdiag + config.damping * diag + 1e-9 * jnp.max(diag) + 1e-12)
+    hess = hess0 + eye * (rdiag + config.damping * diag + 1e-9 * jnp.max(diag) + 1e-12)
     metric = jnp.sum(jnp.abs(hess), axis=1).reshape(h, 2)
     return grad, hess, metric
+
+
+def _structured_model(k: _Consts, d: _Data, v, cos, sin, gdt, ngx, ngy, wn, ez, err, sw2, dtype):
+    """`_gauss_newton`'s J^T W J (2H, 2H) and J^T W e (2H,) without forming J (gauss_newton="structured").
+
+    In c_j = v_j cos(theta_j), s_j = v_j sin(theta_j) every position and velocity row of x_1..x_H is
+    a row of the constant (2H, H) matrix P (pv1) applied to c or s, and a d_C row is
+    (dg/dx_k) P_k c + (dg/dy_k) P_k s. So the model of these rows in (c, s) is the three (H, H)
+    matrices M_ab = P^T diag(w_ab) P (one product, with the gradient's two columns appended). The
+    chain rule to (v, omega) is diagonal in v (d c_j / d v_j = cos theta_j, d s_j / d v_j =
+    sin theta_j) and the constant lower triangle L ([j > a]) in omega (d c_j / d omega_a = -g dt s_j,
+    d s_j / d omega_a = g dt c_j for j > a): elementwise scalings and two (H, H)-sized products. The
+    theta rows are constant (g times the heading rows).
+    """
+    h = v.shape[0]
+
+    def on_p(a):  # (H - 1,) values at x_2..x_H -> P's (2H,) rows (positions x_1..x_H, then velocities)
+        return jnp.concatenate([jnp.zeros((1,), dtype), a, jnp.zeros((h,), dtype)])
+
+    w_cc = jnp.concatenate([sw2[:, 0], sw2[:, 2]]) + on_p(wn * ngx * ngx)
+    w_ss = jnp.concatenate([sw2[:, 1], sw2[:, 3]]) + on_p(wn * ngy * ngy)
+    w_cs = on_p(wn * ngx * ngy)
+    e_c = jnp.concatenate([sw2[:, 0] * err[0], sw2[:, 2] * err[2]]) + on_p(ez * ngx)
+    e_s = jnp.concatenate([sw2[:, 1] * err[1], sw2[:, 3] * err[3]]) + on_p(ez * ngy)
+    pv1 = jnp.asarray(k.pv1, dtype)
+    rhs = jnp.concatenate([w_cc[:, None] * pv1, w_ss[:, None] * pv1, w_cs[:, None] * pv1, e_c[:, None],
+                           e_s[:, None]], axis=1)
+    m = jnp.asarray(k.pv1.T, dtype) @ rhs  # (H, 3H + 2)
+    m_cc, m_ss, m_cs, g_c, g_s = m[:, :h], m[:, h:2 * h], m[:, 2 * h:3 * h], m[:, 3 * h], m[:, 3 * h + 1]
+    m_sc = m_cs.T
+    s1, s2 = -gdt * v * sin, gdt * v * cos  # d (c, s) / d theta, times g dt
+
+    def both_sides(a1, a2, b1, b2):  # sum_ab diag(a_a) M_ab diag(b_b)
+        return a1[:, None] * (m_cc * b1 + m_cs * b2) + a2[:, None] * (m_sc * b1 + m_ss * b2)
+
+    kn = jnp.concatenate([both_sides(cos, sin, s1, s2), both_sides(s1, s2, s1, s2)], axis=0) @ jnp.asarray(
+        k.lower, dtype)  # (2H, H)
+    w_th = sw2[:, 4]
+    lower_part = jnp.concatenate([kn[h:], (s1 * g_c + s2 * g_s)[:, None]], axis=1)
+    head_part = d.gain * w_th[:, None] * jnp.concatenate([d.gain * jnp.asarray(k.head1, dtype), err[4][:, None]],
+                                                           axis=1)
+    ww = jnp.asarray(k.lower_head1_t, dtype) @ jnp.concatenate([lower_part, head_part], axis=0)  # (H, H + 1)
+    hvv, hvw, hww = both_sides(cos, sin, cos, sin), kn[:h], ww[:, :h]
+    grad = jnp.stack([cos * g_c + sin * g_s, ww[:, h]], axis=-1).reshape(-1)
+    # Interleaved as the controls: hess[2i + p, 2j + q] = block_pq[i, j].
+    hess = jnp.stack([jnp.stack([hvv, hvw], -1), jnp.stack([hvw.T, hww], -1)], 1).reshape(2 * h, 2 * h)
+    return hess, grad
 
 
 def _active_projector(config, u, eps, lo, hi):
