@@ -33,11 +33,18 @@ import numpy as np
 from endojax.agents.train import hardware_description, train
 
 
+def _presets_module():
+    """experiments/train.py as a module (the scripts are not a package), loaded once."""
+    if "endojax_train_cli" not in sys.modules:
+        spec = importlib.util.spec_from_file_location("endojax_train_cli", Path(__file__).with_name("train.py"))
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = mod  # (dataclasses look their module up there)
+        spec.loader.exec_module(mod)
+    return sys.modules["endojax_train_cli"]
+
+
 def _presets():
-    spec = importlib.util.spec_from_file_location("endojax_train_cli", Path(__file__).with_name("train.py"))
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # (dataclasses look their module up there)
-    spec.loader.exec_module(mod)
+    mod = _presets_module()
     return mod.PRESETS, mod.DEFAULT_PRESET
 
 
@@ -180,6 +187,7 @@ def main(argv=None):
         "compile_s": max(first_chunk_s - steady_chunk_s, 0.0),
         "curve": [{k: r.get(k) for k in ("env_steps", "wall_clock_s", "success_rate", "return_mean",
                                           "path_ratio_mean", "length_mean")} for r in evals],
+        "best": res.summary.get("best"),
     }
     if not args.no_env_only:
         out.update(env_only_throughput(env, config.num_envs))
@@ -197,6 +205,7 @@ def main(argv=None):
         f"{wall:.1f} s wall clock (compilation included, about {out['compile_s']:.1f} s).",
         f"- Final deterministic success: {out['success_rate']:.2f} over {out['eval_episodes']} episodes "
         f"(uniform random policy: {out['random_policy_success_rate']:.2f}).",
+        *([f"- Kept {_presets_module().best_line(out['best'])}."] if out["best"] else []),
         f"- Training loop: {out['train_env_steps_per_s']:.0f} env steps/s steady state"
         + (f"; environment alone ({config.num_envs} envs, random actions): "
            f"{out['env_only_env_steps_per_s']:.0f} env steps/s." if "env_only_env_steps_per_s" in out else "."),

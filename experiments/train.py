@@ -207,11 +207,25 @@ def main(argv=None):
     for k, v in s["comparison"].items():
         print(f"  {k:16s} trained {v['trained']:8.3f}   random {v['random']:8.3f}"
               f"   {'better' if v['trained_better'] else 'NOT better'}")
+    if "best" in s:
+        print(best_line(s["best"]))
     if args.export:
         from endojax.agents.policy import export_policy
 
         print(f"policy exported to {export_policy(run_dir, args.export)}")
     return result
+
+
+def best_line(best: dict) -> str:
+    """One line on the summary's kept best policy (TrainConfig.keep_best)."""
+    sel = best["selected_by"]
+    line = (f"best policy: {best['policy_dir']} (evaluation at {sel['env_steps']} env steps: success "
+            f"{sel.get('success_rate', float('nan')):.2f}")
+    if best["is_final"]:
+        return line + "; the final policy)"
+    return line + (f"); on held-out episodes (seed {best['heldout_seed']}): success "
+                   f"{best['heldout'].get('success_rate', float('nan')):.2f}, the final policy "
+                   f"{best['final_heldout'].get('success_rate', float('nan')):.2f}")
 
 
 def _train_seeds(args, env, config, run_dir, preset):

@@ -1,6 +1,7 @@
 """Trainer: learning on the toy task, what collection stores, exact resume, DDPG/MLP paths."""
 
 import json
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -105,6 +106,41 @@ def test_staggered_starts_end_each_first_episode_early_by_truncation(toy):
     assert np.mean(ends == config.episode_length - u) >= 0.75
 
 
+def test_best_policy_is_kept_across_resumes_and_scored_on_held_out_episodes(toy, tmp_path):
+    from endojax.agents.policy import load_policy
+    from endojax.agents.train import summarize_episodes
+
+    env, config, trainer = toy
+    e1 = config.eval_every_chunks * config.env_steps_per_chunk
+    a = train(env, config, tmp_path / "a", total_env_steps=2 * e1, progress=False, trainer=trainer)
+    evals = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    evals = [r for r in evals if r["kind"] == "eval"]
+    assert evals[1]["success_rate"] > evals[0]["success_rate"]  # (so the second is the best)
+    kept = json.loads((tmp_path / "a" / "best_policy" / "best.json").read_text())
+    assert kept["env_steps"] == 2 * e1 and a.summary["best"]["is_final"]
+    assert {k: kept[k] for k in evals[1]} == evals[1]
+    load_policy(tmp_path / "a" / "best_policy")
+    # a fresh run ignores a best policy left in its folder
+    best_a = tmp_path / "a" / "best_policy"
+    (tmp_path / "b").mkdir()
+    shutil.copytree(best_a, tmp_path / "b" / "best_policy")
+    b = train(env, config, tmp_path / "b", total_env_steps=e1, progress=False, trainer=trainer)
+    assert json.loads((tmp_path / "b" / "best_policy" / "best.json").read_text())["env_steps"] == e1
+    # a resumed run keeps a better kept policy (here a's) over its own worse evaluation, and scores
+    # both on held-out episodes: the kept policy's score is exactly a's final policy's
+    shutil.rmtree(tmp_path / "b" / "best_policy")
+    shutil.copytree(best_a, tmp_path / "b" / "best_policy")
+    again = train(env, config, tmp_path / "b", total_env_steps=e1, resume=True, progress=False, trainer=trainer)
+    assert json.loads((tmp_path / "b" / "best_policy" / "best.json").read_text()) == kept
+    best = again.summary["best"]
+    assert not best["is_final"] and best["heldout_seed"] == config.eval_seed + 1
+    for key, state in (("heldout", a.state), ("final_heldout", b.state)):
+        want = summarize_episodes(jax.device_get(trainer.evaluate(state.agent.params, state.obs_norm,
+                                                                  config.eval_seed + 1)))
+        assert best[key] == {k: want[k] for k in best[key]} and "success_rate" in best[key]
+    assert json.loads((tmp_path / "b" / "summary.json").read_text())["best"] == best
+
+
 def test_resume_is_bit_identical_to_uninterrupted_training(toy, tmp_path):
     env, config, trainer = toy
     steps = 4 * config.env_steps_per_chunk
@@ -183,3 +219,9 @@ def test_train_cli_presets_and_overrides(capsys):
         cli.main(["--preset", "cpu-toy", "--seeds", "0,x", "--run-dir", "unused"])
     with pytest.raises(SystemExit, match="give one"):
         cli.main(["--preset", "cpu-toy", "--seed", "1", "--seeds", "0,1", "--run-dir", "unused"])
+    sel = {"env_steps": 100, "success_rate": 1.0}
+    assert cli.best_line({"policy_dir": "r/best_policy", "selected_by": sel, "is_final": True}).endswith(
+        "at 100 env steps: success 1.00; the final policy)")
+    line = cli.best_line({"policy_dir": "r/best_policy", "selected_by": sel, "is_final": False, "heldout_seed": 7,
+                          "heldout": {"success_rate": 0.9}, "final_heldout": {"success_rate": 0.0}})
+    assert line.endswith("(seed 7): success 0.90, the final policy 0.00")

@@ -47,7 +47,7 @@ _STRUCTURAL_FIELDS = (
 # Fields that may change between a run and its resumption without affecting the result.
 _BOOKKEEPING_FIELDS = (
     "total_env_steps", "eval_every_chunks", "eval_episodes", "eval_seed",
-    "checkpoint_every_chunks", "keep_checkpoints", "checkpoint_replay",
+    "checkpoint_every_chunks", "keep_checkpoints", "checkpoint_replay", "keep_best",
 )
 
 

@@ -134,6 +134,13 @@ class TrainConfig:
       checkpoint_every_chunks, keep_checkpoints, checkpoint_replay: periodic orbax
         checkpoints in `run_dir/checkpoints`; without the replay the checkpoint is
         small but resuming is approximate (the buffer restarts empty).
+      keep_best: `train` exports the policy of the best evaluation so far (success rate,
+        then return; also across resumes) to `run_dir/best_policy/` with that evaluation
+        in `best.json`. Picked on the evaluation episodes it is then scored on, it is
+        biased upwards, so when it is not the final policy the summary's "best" entry also
+        has both evaluated on held-out episodes (seed eval_seed + 1). Why: a deterministic
+        guidewire policy's success flipped from 50/50 to 0/50 between two evaluations
+        (session 21, H100).
       seed: PRNG seed of the run.
     Devices:
       devices: data-parallel device count. None = every visible device (all hosts' after
@@ -189,6 +196,7 @@ class TrainConfig:
     checkpoint_every_chunks: int = 50
     keep_checkpoints: int = 3
     checkpoint_replay: bool = True
+    keep_best: bool = True
     seed: int = 0
 
     devices: Optional[int] = None
@@ -1100,6 +1108,25 @@ def train(
                        f"path ratio {rec.get('path_ratio_mean', float('nan')):.3f} ({config.eval_episodes} episodes)")
         return rec
 
+    best_dir = run_dir / "best_policy" if run_dir is not None and config.keep_best and not multi_process else None
+    best_score = _best_score(best_dir) if resume else None  # (a fresh run replaces a stale best)
+
+    def keep_if_best(state, rec):
+        nonlocal best_score
+        if best_dir is None or "success_rate" not in rec:
+            return
+        score = (rec["success_rate"], rec.get("return_mean", -math.inf))
+        if best_score is None or score > best_score:
+            from endojax.agents.policy import export_policy
+
+            export_policy(state, best_dir, trainer=trainer)
+            # (the statistics themselves, not the exported mean and std: a held-out evaluation of the
+            # kept policy then runs exactly as it did when it was picked)
+            norm = jax.device_get(state.obs_norm)
+            stats = {f: np.asarray(getattr(norm, f)).tolist() for f in ("count", "mean", "m2")}
+            (best_dir / "best.json").write_text(json.dumps({**rec, "obs_norm_state": stats}, indent=1))
+            best_score = score
+
     def save(state, wall):
         if run_dir is not None and not multi_process:
             ckpt.save_checkpoint(run_dir, state, config=config, env_info=env_info,
@@ -1127,6 +1154,7 @@ def train(
             chunk_index = rec["env_steps"] // per_chunk
             if config.eval_every_chunks > 0 and chunk_index % config.eval_every_chunks == 0:
                 last_eval = run_eval(state, wall)
+                keep_if_best(state, last_eval)
             # success: of the (exploring) training episodes of the last 10 chunks; eval: the last evaluation's.
             bar.set_postfix(steps_s=f"{rec['env_steps_per_s']:.0f}", success=f"{succ:.2f}",
                             ret=f"{rec.get('episode_return', float('nan')):.2f}",
@@ -1143,13 +1171,58 @@ def train(
     wall = wall_offset + time.perf_counter() - t_start
     if last_eval is None or last_eval["env_steps"] != int(state.env_steps):
         last_eval = run_eval(state, wall)
+        keep_if_best(state, last_eval)
     save(state, wall)
     rand = summarize_episodes(jax.device_get(
         trainer.evaluate(state.agent.params, state.obs_norm, config.eval_seed, random_policy=True)))
     summary = build_summary(last_eval, rand, config, env_info, int(state.env_steps),
                             int(state.grad_steps), wall)
+    if best_dir is not None and best_score is not None:
+        summary["best"] = _best_summary(trainer, state, best_dir, config.eval_seed + 1)
     log.close(summary)
     return TrainResult(state=state, trainer=trainer, run_dir=run_dir, summary=summary)
+
+
+_BEST_KEYS = ("env_steps", "wall_clock_s", "success_rate", "return_mean", "path_ratio_mean", "length_mean")
+
+
+def _best_score(best_dir: Optional[Path]) -> Optional[tuple]:
+    """(success rate, return) of the evaluation kept in best_dir/best.json, or None."""
+    if best_dir is None or not (best_dir / "best.json").exists():
+        return None
+    rec = json.loads((best_dir / "best.json").read_text())
+    return rec["success_rate"], rec.get("return_mean", -math.inf)
+
+
+def _best_summary(trainer: Trainer, state: TrainState, best_dir: Path, heldout_seed: int) -> dict:
+    """The summary's "best" entry: the kept policy's selecting evaluation and, when it is not the final
+    policy, it and the final policy on the held-out episodes of `heldout_seed`."""
+    import flax.serialization
+
+    from endojax.agents.policy import _PARAMS_FILE
+
+    rec = json.loads((best_dir / "best.json").read_text())
+    out = {"policy_dir": str(best_dir), "selected_by": {k: rec[k] for k in _BEST_KEYS if k in rec}}
+    if rec["env_steps"] == int(state.env_steps):
+        out["is_final"] = True
+        return out
+    params = jax.device_get(state.agent.params)
+    norm = jax.device_get(state.obs_norm)
+    kept = flax.serialization.msgpack_restore((best_dir / _PARAMS_FILE).read_bytes())
+    kept = flax.serialization.from_state_dict({"embedder": params["embedder"], "policy": params["policy"],
+                                               "obs_norm": kept["obs_norm"]}, kept)
+    cast = lambda new, old: np.asarray(new, np.asarray(old).dtype)  # noqa: E731 (the same compiled evaluate)
+    best_params = {**params, "embedder": jax.tree.map(cast, kept["embedder"], params["embedder"]),
+                   "policy": jax.tree.map(cast, kept["policy"], params["policy"])}
+    best_norm = norm.replace(**{f: cast(v, getattr(norm, f)) for f, v in rec["obs_norm_state"].items()})
+    on_heldout = lambda p, n: summarize_episodes(  # noqa: E731
+        jax.device_get(trainer.evaluate(p, n, heldout_seed)))
+    keys = _BEST_KEYS[2:]
+    best_h, final_h = on_heldout(best_params, best_norm), on_heldout(params, norm)
+    out.update(is_final=False, heldout_seed=heldout_seed,
+               heldout={k: best_h[k] for k in keys if k in best_h},
+               final_heldout={k: final_h[k] for k in keys if k in final_h})
+    return out
 
 
 def build_summary(trained: dict, random: dict, config: TrainConfig, env_info: dict,
