@@ -194,6 +194,11 @@ class Policy:
         self._params = jax.tree.map(jnp.asarray, payload)
         self._act = jax.jit(self._act_impl)
 
+    @property
+    def params(self) -> dict:
+        """{"embedder", "policy", "obs_norm": {"mean", "std"}}: the exported arrays."""
+        return self._params
+
     def initial_carry(self, batch_size: Optional[int] = None) -> Carry:
         return self._networks.initial_carry(() if batch_size is None else (batch_size,))
 

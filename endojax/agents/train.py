@@ -1197,9 +1197,7 @@ def _best_score(best_dir: Optional[Path]) -> Optional[tuple]:
 def _best_summary(trainer: Trainer, state: TrainState, best_dir: Path, heldout_seed: int) -> dict:
     """The summary's "best" entry: the kept policy's selecting evaluation and, when it is not the final
     policy, it and the final policy on the held-out episodes of `heldout_seed`."""
-    import flax.serialization
-
-    from endojax.agents.policy import _PARAMS_FILE
+    from endojax.agents.policy import load_policy
 
     rec = json.loads((best_dir / "best.json").read_text())
     out = {"policy_dir": str(best_dir), "selected_by": {k: rec[k] for k in _BEST_KEYS if k in rec}}
@@ -1208,9 +1206,7 @@ def _best_summary(trainer: Trainer, state: TrainState, best_dir: Path, heldout_s
         return out
     params = jax.device_get(state.agent.params)
     norm = jax.device_get(state.obs_norm)
-    kept = flax.serialization.msgpack_restore((best_dir / _PARAMS_FILE).read_bytes())
-    kept = flax.serialization.from_state_dict({"embedder": params["embedder"], "policy": params["policy"],
-                                               "obs_norm": kept["obs_norm"]}, kept)
+    kept = load_policy(best_dir).params  # (checksums and shapes checked)
     cast = lambda new, old: np.asarray(new, np.asarray(old).dtype)  # noqa: E731 (the same compiled evaluate)
     best_params = {**params, "embedder": jax.tree.map(cast, kept["embedder"], params["embedder"]),
                    "policy": jax.tree.map(cast, kept["policy"], params["policy"])}

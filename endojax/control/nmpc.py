@@ -738,6 +738,7 @@ def _gauss_newton(config, mats, d: _Data, u, mu, rho, rollout=None):
     err = [comps[i][1:] - d.x_ref[1:, i] for i in range(5)]  # (H,) each: px, py, vx, vy, theta
     sw2 = 2.0 * d.sw  # (H, 5)
     rdiag = jnp.broadcast_to(2.0 * d.rw, (h, 2)).reshape(-1)
+    eye = jnp.eye(2 * h, dtype=dtype)
     if config.gauss_newton == "jacobian":
         # (2 [x, y], H, 2H): C_x = diag(cos) E - g dt diag(v sin) L, C_y = diag(sin) E + g dt diag(v cos) L.
         col = jnp.stack([cos, sin])[:, :, None] * jnp.asarray(k.even, dtype) + (
@@ -754,9 +755,8 @@ def _gauss_newton(config, mats, d: _Data, u, mu, rho, rollout=None):
         diag = jnp.sum(wvec[:, None] * jac * jac, axis=0) + rdiag  # the diagonal, without a gather
     else:
         hess0, grad0 = _structured_model(k, d, v, cos, sin, gdt, ngx, ngy, wn, ez, err, sw2, dtype)
-        diag = jnp.sum(hess0 * jnp.eye(2 * h, dtype=dtype), axis=1) + rdiag
+        diag = jnp.sum(hess0 * eye, axis=1) + rdiag
     grad = grad0 + rdiag * (u - d.u_rl).reshape(-1)
-    eye = jnp.eye(2 * h, dtype=dtype)
     hess = hess0 + eye * (rdiag + config.damping * diag + 1e-9 * jnp.max(diag) + 1e-12)
     metric = jnp.sum(jnp.abs(hess), axis=1).reshape(h, 2)
     return grad, hess, metric
