@@ -23,9 +23,10 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
-from brax.envs.base import Env
+if TYPE_CHECKING:  # (brax imports MJX: endojax.sim imports it first, quietly)
+    from brax.envs.base import Env
 
 from endojax.agents.train import TrainConfig, train, train_preset
 from endojax.env.navigation import MILD_RANDOMISATION

@@ -7,6 +7,7 @@ See docs/training.md for the algorithm, the replay design, what a "step" counts,
 semantics and the presets.
 """
 
+import endojax.sim  # noqa: F401  (first: it imports MJX without Warp's import-time print; brax, below, imports MJX)
 from endojax.agents.checkpoint import (
     CheckpointError,
     latest_checkpoint,
