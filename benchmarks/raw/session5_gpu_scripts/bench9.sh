@@ -20,5 +20,6 @@ echo "rc=$? $((SECONDS-S)) s"
 grep -v "^\s*$" $OUT/r/bench_train.log | grep -vE "^\s+(Page|Volunt|Invol|Swaps|File sys|Socket|Signals|Average|Exit|Minor|Major|Percent|System time|User time|Command)" | tail -14 | cut -c1-300
 cp $ROOT/runs/arch/metrics.jsonl $OUT/r/ 2>/dev/null
 timeout 60 python3 -c "from endojax.evaluation import load_policy_params as l; l('$ROOT/runs/arch', export_dir='$ROOT/runs/arch/policy')" 2>&1 | tail -2
-(cd $ROOT/runs/arch && tar -czf $OUT/pol.tgz policy metrics.jsonl $(ls -d best_policy best.json 2>/dev/null))  # keep_best's (session 22)
+# one tarball per policy folder: the device tool returns files of at most 16 MiB, and the two together were 19 MB (session 22)
+(cd $ROOT/runs/arch && tar -czf $OUT/pol.tgz policy metrics.jsonl && { [ ! -d best_policy ] || tar -czf $OUT/best.tgz best_policy best.json; })
 ls -la $OUT $OUT/r; cat $OUT/r/*.md 2>/dev/null | head -30
