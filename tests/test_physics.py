@@ -1,7 +1,10 @@
 """The MJX physics step: chain kinematics, agreement with MuJoCo, readouts, actuation limits, batched stability."""
 
 import dataclasses
+import importlib.util
 import math
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -253,18 +256,15 @@ def test_importing_the_env_and_the_trainer_prints_no_warp_noise():
     """MJX prints "Failed to import warp" on import without the optional Warp backend; endojax.sim imports
     MJX first with that print captured, also where brax (which imports MJX) comes in through endojax.env or
     endojax.agents. Only MJX's own import is captured, and only its stdout (stderr's warnings still show)."""
-    import importlib.util
-    import subprocess
-    import sys
-
     if importlib.util.find_spec("warp") is not None:
         pytest.skip("Warp is installed: MJX has nothing to complain about, and nothing is captured")
     raw = subprocess.run([sys.executable, "-c", "import mujoco.mjx"], capture_output=True, text=True, timeout=120)
     if "Failed to import warp" not in raw.stdout:
         pytest.skip("this MJX prints nothing without Warp: nothing to capture")
-    probe = "import mujoco.mjx, sys; print('after', 'mujoco.mjx' in sys.modules)"
+    # MJX must already be loaded (quietly) by the endojax import, and stdout must work again after it
+    probe = "import sys; print('mjx loaded', 'mujoco.mjx' in sys.modules)"
     for first in ("endojax.env.navigation", "endojax.agents"):  # the two ways in that bring brax
         out = subprocess.run([sys.executable, "-c", f"import {first}; {probe}"], capture_output=True, text=True,
                              timeout=120)
         assert out.returncode == 0, out.stderr
-        assert "warp" not in out.stdout.lower() and out.stdout.strip() == "after True", (first, out.stdout)
+        assert "warp" not in out.stdout.lower() and out.stdout.strip() == "mjx loaded True", (first, out.stdout)
