@@ -12,6 +12,7 @@ suite runs in two workers: pyproject.toml) each worker has its own cache.
 import copy
 import importlib.util
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 
@@ -27,8 +28,9 @@ def experiment_script():
 
     def load(name):
         path = Path(__file__).parents[1] / "experiments" / f"{name}.py"
-        spec = importlib.util.spec_from_file_location(name, path)
+        spec = importlib.util.spec_from_file_location(f"experiments_{name}", path)
         mod = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = mod  # dataclasses resolve string annotations through sys.modules
         spec.loader.exec_module(mod)
         return mod
 
