@@ -6,7 +6,8 @@ root) and reused by every script; the scripts run in this process on one quick e
 rollouts share one evaluator (compiled program) per policy network, NMPC and block, with
 tests/test_evaluation.py too (tests/conftest.py). The generalisation row of compare_anatomies
 compiles two more programs and is left out here (--skip-generalisation);
-`python experiments/compare_anatomies.py --quick` runs it.
+`python experiments/compare_anatomies.py --quick` runs it, and tests/test_held_out_arches.py checks
+its bank (never a training arch; the env serves the three targets) without compiling.
 """
 
 import json
