@@ -38,6 +38,7 @@ from brax.envs.base import Env, State
 
 from endojax.anatomy import projection, vessel
 from endojax.anatomy.vessel import VesselTree
+from endojax.env import start_pose
 from endojax.sim import contact as contact_lib
 from endojax.sim import physics as physics_lib
 from endojax.sim.guidewire import GuidewireConfig
@@ -216,6 +217,9 @@ class NavigationEnv(Env):
         # The introducer radius is the anatomy's (its first node is on the introducer branch).
         self.introducer_radius_mm = float(first.node_radius_mm[0])
         self.n_branches = int(np.max(np.asarray(vessel_tree.seg_branch))) + 1  # static, for the filleted SDF
+        # (n_anatomies,) rotation [rad] added to every reset's: the J-tip turned where its start at 0 would
+        # reach through the wall (endojax.env.start_pose; 0, and the start unchanged, everywhere else).
+        self.start_rotation_rad = start_pose.start_rotations(self)
 
     def with_target_ids(self, target_ids: jax.Array) -> "NavigationEnv":
         """A copy that draws each episode's target from `target_ids` ((T,) int32 indices into the
@@ -317,7 +321,7 @@ class NavigationEnv(Env):
         }
         m, tree = self._model(info)
         sdf_fn = self.sdf_fn(tree)
-        data = self.physics.init(m, *self._start_pose(rng))
+        data = self.physics.init(m, *self._start_pose(rng, anatomy))
         wire = self.physics.readout(m, data, sdf_fn)
         origin = projection.project(tree.insertion_point_mm, self.rot)
         track2d = projection.project(wire.tracking_mm, self.rot)
@@ -348,14 +352,16 @@ class NavigationEnv(Env):
         }
         return State(pipeline_state=data, obs=obs, reward=zero, done=zero, metrics=metrics, info=info)
 
-    def _start_pose(self, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """(inserted length [mm], rotation [rad]) at reset. Its key is folded out of the reset key, not split
-        from it, so that configs without start randomisation keep their reset streams bit for bit."""
+    def _start_pose(self, rng: jax.Array, anatomy: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(inserted length [mm], rotation [rad]) at reset: the rotation is the anatomy's start rotation plus
+        one drawn from `initial_rotation_range_rad`. Its key is folded out of the reset key, not split from
+        it, so that configs without start randomisation keep their reset streams bit for bit."""
         cfg = self.config
         k_ins, k_rot = jax.random.split(jax.random.fold_in(rng, 0x5747))
         lo, hi = cfg.initial_rotation_range_rad
         inserted = cfg.initial_insertion_mm + cfg.initial_insertion_extra_mm * jax.random.uniform(k_ins, ())
-        return inserted, jax.random.uniform(k_rot, (), minval=lo, maxval=hi)
+        turn = jnp.asarray(self.start_rotation_rad)[anatomy]
+        return inserted, jax.random.uniform(k_rot, (), minval=lo, maxval=hi) + turn
 
     def step(self, state: State, action: jax.Array) -> State:
         cfg = self.config
