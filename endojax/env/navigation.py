@@ -82,10 +82,12 @@ class NavigationConfig:
       friction_range: per-environment wall friction coefficient, uniform in [lo, hi]; None keeps the wire's.
       action_noise_std: std of Gaussian noise on the executed action, as a fraction of the limits.
       Start randomisation (off at the defaults; it varies the episodes without changing the dynamics):
-      initial_rotation_range_rad: the wire's rotation about its axis at reset [rad], uniform in [lo, hi]
-        (the J-tip's orientation; the rotation drive holds it until commanded). The observation has no
-        rotation encoder: in the frontal projection a J turned by +r and -r looks the same at reset (tip
-        x, y equal to 0.01 mm on the default arch), so a range symmetric about 0 is ambiguous to the policy.
+      initial_rotation_range_rad: the wire's rotation about its axis at reset [rad] (the J-tip's
+        orientation; the rotation drive holds it until commanded), uniform in [lo, hi] on top of the
+        anatomy's start rotation (`env.start_rotation_rad`: 0 unless the J-tip would start through the
+        wall, `endojax.env.start_pose`). The observation has no rotation encoder: in the frontal
+        projection a J turned by +r and -r looks the same at reset (tip x, y equal to 0.01 mm on the
+        default arch), so a range symmetric about 0 is ambiguous to the policy.
       initial_insertion_extra_mm: extra inserted length at reset [mm], uniform in [0, extra], on top of
         initial_insertion_mm (which stays the retraction limit).
     """
