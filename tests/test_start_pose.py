@@ -1,6 +1,6 @@
 """The wire's start rotation per anatomy (`endojax.env.start_pose`).
 
-Before it, every episode on 16 of 81 generated arches failed at its first step (the J-tip's rest shape
+Before it, every episode on 16 of 80 generated arches failed at its first step (the J-tip's rest shape
 reached through the descending aorta's wall), e.g. on the quick generalisation bank's first arch, for
 every method alike.
 """

@@ -2,8 +2,8 @@
 
 At reset the wire is inserted `initial_insertion_mm` past the insertion point with its tip in the
 rest (J) shape, rotated by `initial_rotation_range_rad` about its axis. On the default arch that
-pose lies inside the lumen; on a generated arch it may not: in 16 of 81 generated arches (train.py's
-64-arch bank and the 16 held-out arches, session 23) the J at rotation 0 reached through the wall
+pose lies inside the lumen; on a generated arch it may not: in 16 of 80 generated arches (13 of train.py's
+64-arch bank, 3 of the 16 held-out arches; session 23) the J at rotation 0 reached through the wall
 of the descending aorta (up to 3.6 mm) and every episode there failed at its first step, for every
 policy. The J's rotation is the robot's own degree of freedom, so the fix is to start it turned:
 
