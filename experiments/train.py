@@ -97,7 +97,8 @@ PRESETS: dict[str, RunPreset] = {
     ),
     "gpu-random-arch": RunPreset(
         # 260 mm: the bank's longest target path is 231 mm, past the 250 mm default wire's reach (the env refuses it)
-        make_env=lambda **kw: _bank_env(**{"targets": ("bct", "lcca", "lsa"), "max_steps": 200, "length_mm": 260.0, **kw}),
+        make_env=lambda **kw: _bank_env(**{"targets": ("bct", "lcca", "lsa"), "max_steps": 200, "length_mm": 260.0,
+                                           **kw}),
         config=train_preset("gpu", episode_length=200, replay_capacity_episodes=20_000,
                             total_env_steps=50_000_000, eval_episodes=50),
         env_name="NavigationEnv(bank of 64 generated arches, BCT/LCCA/LSA)",

@@ -37,6 +37,20 @@ def experiment_script():
     return load
 
 
+@pytest.fixture(scope="session")
+def train_bank(experiment_script):
+    """experiments/train.py's gpu-random-arch preset without building it: (its bank's ArchConfigs, the keywords
+    it gives make_env), read from the script's own builder with make_bank and make_env stubbed out."""
+    import endojax.anatomy.arch as arch
+
+    kwargs = {}
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(arch, "make_bank", lambda configs: configs)
+        mp.setattr("endojax.env.navigation.make_env", lambda configs, **kw: kwargs.update(kw) or configs)
+        configs = experiment_script("train").PRESETS["gpu-random-arch"].make_env()
+    return configs, kwargs
+
+
 def pytest_configure(config):
     global _SESSION_CACHE
     if jax.config.jax_compilation_cache_dir is None and _SESSION_CACHE is None:

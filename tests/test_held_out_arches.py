@@ -8,33 +8,15 @@ import numpy as np
 import pytest
 
 from endojax import evaluation as E
-from endojax.anatomy.arch import ARCH_TYPES, ArchConfig, make_arch, random_configs
-
-
-def _train_bank_configs(train_script):
-    """The configs of experiments/train.py's randomised bank, read from the script's own builder."""
-    seen = {}
-
-    def record(n, seed, **kw):
-        seen["configs"] = random_configs(n, seed=seed, **kw)
-        return seen["configs"]
-
-    with pytest.MonkeyPatch.context() as mp:
-        import endojax.anatomy.arch as arch
-
-        mp.setattr(arch, "make_bank", lambda configs: configs)  # no arrays or env needed
-        mp.setattr(arch, "random_configs", record)
-        mp.setattr("endojax.env.navigation.make_env", lambda tree, **kw: tree)
-        train_script._bank_env()
-    return seen["configs"]
+from endojax.anatomy.arch import ARCH_TYPES, ArchConfig, make_arch
 
 
 @pytest.mark.parametrize("quick", [True, False])
-def test_held_out_arches_are_never_training_arches(quick, experiment_script):
+def test_held_out_arches_are_never_training_arches(quick, train_bank):
     preset = E.experiment_preset(quick)
     bank, configs = E.held_out_bank(preset)
     assert len(configs) == preset.held_out_arches == bank.insertion_point_mm.shape[0]
-    training = [ArchConfig(), *_train_bank_configs(experiment_script("train"))]
+    training = [ArchConfig(), *train_bank[0]]
     assert len(training) == 65
     assert not set(configs) & set(training)
     # distinct geometry too, not only distinct configs: no held-out centreline equals a training one

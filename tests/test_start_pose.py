@@ -35,8 +35,9 @@ def held_out_env():
 def test_a_start_through_the_wall_is_turned_and_clears_it(held_out_env):
     env = held_out_env
     tree = env.anatomy(0)
+    qpos = start_pose.start_qpos(env.physics, env.config.initial_insertion_mm)
     pen = lambda r: start_pose.start_penetration_mm(env.physics, env.sdf_fn(tree), tree.insertion_point_mm,
-                                                    tree.insertion_dir, env.config.initial_insertion_mm, [r])[0]
+                                                    tree.insertion_dir, qpos, [r])[0]
     assert pen(0.0) > 1.0  # rotation 0: the J-tip's surface over 1 mm past the wall (the failure threshold)
     turn = float(env.start_rotation_rad[0])
     assert turn != 0.0 and pen(turn) <= -start_pose.START_CLEARANCE_MM
@@ -79,19 +80,14 @@ def test_an_anatomy_no_rotation_can_start_in_is_refused():
         make_env(narrow, targets=("goal",), n_body=3, n_tip=2, length_mm=150.0)
 
 
-def test_train_random_arch_preset_wire_reaches_its_whole_bank(experiment_script, monkeypatch):
+def test_train_random_arch_preset_wire_reaches_its_whole_bank(train_bank):
     """train.py's gpu-random-arch preset was refused at construction (its 64-arch bank has a 231 mm target
     path, past the 250 mm default wire's reach). Its env kwargs, with the bank's longest-path arch alone
-    (building all 64 arches and their starts takes ~30 s; benchmarks/raw/cpu_session23_2026-12-22/ has that run)."""
-    train = experiment_script("train")
-    seen = {}
-    monkeypatch.setattr("endojax.anatomy.arch.make_bank", lambda configs: configs)
-    monkeypatch.setattr("endojax.env.navigation.make_env", lambda configs, **kw: seen.update(kw) or configs)
-    configs = train.PRESETS["gpu-random-arch"].make_env()
+    (building all 64 arches and their starts takes ~30 s on CPU)."""
+    configs, kw = train_bank
     assert len(configs) == 64
-    monkeypatch.undo()
     longest = max(configs, key=lambda c: float(np.max(np.asarray(make_arch(c).target_path_len_mm))))
     with pytest.raises(ValueError, match="shorter than the longest target path"):
-        make_env(make_arch(longest), **{**seen, "length_mm": 250.0})
-    env = make_env(make_arch(longest), **seen)
+        make_env(make_arch(longest), **{**kw, "length_mm": 250.0})
+    env = make_env(make_arch(longest), **kw)
     assert env.wire.length_mm == 260.0 and float(np.max(np.asarray(env.tree.target_path_len_mm))) > 230.0

@@ -41,10 +41,16 @@ def candidate_rotations() -> np.ndarray:
     return np.concatenate([[0.0], ordered * step])
 
 
+def start_qpos(physics: physics_lib.Physics, inserted_mm: float) -> np.ndarray:
+    """(nq,) float64 the physics' start pose (`Physics.init`) with `inserted_mm` [mm] at rotation 0. The same
+    for every anatomy (the insertion pose is the model's, not the qpos)."""
+    return np.asarray(physics.init(physics.model, inserted_mm, 0.0).qpos, dtype=np.float64)
+
+
 def start_penetration_mm(physics: physics_lib.Physics, sdf_fn, insertion_point_mm, insertion_dir,
-                         inserted_mm: float, rotations_rad) -> np.ndarray:
+                         qpos: np.ndarray, rotations_rad) -> np.ndarray:
     """(R,) deepest capsule surface past the wall [mm] (negative: the least clearance) of the start pose
-    with `inserted_mm` at each of `rotations_rad` (R,), over the wire past the insertion point.
+    `qpos` (:func:`start_qpos`) turned to each of `rotations_rad` (R,), over the wire past the insertion point.
 
     sdf_fn: (..., 3) mm -> (...) mm, negative inside (the env's lumen, introducer included).
     """
@@ -54,7 +60,6 @@ def start_penetration_mm(physics: physics_lib.Physics, sdf_fn, insertion_point_m
     mj.body_pos[1] = np.asarray(placed.body_pos[1])
     mj.body_quat[1] = np.asarray(placed.body_quat[1])
     data = mujoco.MjData(mj)
-    qpos = np.asarray(physics.init(physics.model, inserted_mm, 0.0).qpos, dtype=np.float64)
     rotate_q = int(mj.jnt_qposadr[mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_JOINT, gw.ROTATE_JOINT)])
     sites = [mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_SITE, gw.site_name(i)) for i in range(config.n_segments)]
     sites.append(mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_SITE, gw.TIP_SITE))
@@ -81,6 +86,7 @@ def start_rotations(env) -> np.ndarray:
     lo, hi = cfg.initial_rotation_range_rad
     spread = np.unique([lo, hi])  # the range's ends: a start must fit across the whole range
     inserted = np.unique([cfg.initial_insertion_mm, cfg.initial_insertion_mm + cfg.initial_insertion_extra_mm])
+    poses = [start_qpos(env.physics, float(s)) for s in inserted]  # once: the same for every anatomy
     out = np.zeros(env.n_anatomies, np.float32)
     for a in range(env.n_anatomies):
         tree = env.anatomy(a)
@@ -89,7 +95,7 @@ def start_rotations(env) -> np.ndarray:
         def worst(offsets):  # (K,) -> (K,) deepest penetration over the range's ends and insertions
             rot = (np.asarray(offsets)[:, None] + spread[None, :]).ravel()
             pen = np.stack([start_penetration_mm(env.physics, sdf_fn, tree.insertion_point_mm, tree.insertion_dir,
-                                                 float(s), rot) for s in inserted])
+                                                 q, rot) for q in poses])
             return pen.max(axis=0).reshape(len(offsets), len(spread)).max(axis=1)
 
         if worst([0.0])[0] <= 0.0:
