@@ -764,6 +764,10 @@ def add_common_args(ap) -> None:
     ap.add_argument("--nmpc", action="append", default=[], metavar="KEY=VALUE",
                     help="override an NMPCConfig field of the refinement (repeatable), e.g. --nmpc tip_heading=lumen "
                          "--nmpc horizon=5")
+    ap.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a make_env keyword of the experiments' env (repeatable; NavigationConfig or "
+                         "GuidewireConfig field), e.g. --env-set action_noise_std=0.0 to evaluate in a policy's "
+                         "training env; training here uses it too")
     ap.add_argument("--per-target", action="store_true",
                     help="one policy per target and algorithm (trained together, one vmapped program; "
                          "<run-root>/<algo>/<target>/) instead of one policy for the three targets")
@@ -828,7 +832,25 @@ def setup(args):
     preset = experiment_preset(args.quick)
     if args.block:
         preset = dataclasses.replace(preset, block=int(args.block))
+    env_set = getattr(args, "env_set", None)
+    if env_set:
+        try:
+            preset = with_env_overrides(preset, env_set)
+        except ValueError as e:
+            raise SystemExit(str(e)) from None
     return preset, experiment_env(preset)
+
+
+def with_env_overrides(preset: ExperimentPreset, overrides) -> ExperimentPreset:
+    """`preset` with make_env keywords from "KEY=VALUE" strings (`--env-set`; NavigationConfig or
+    GuidewireConfig fields) replacing or joining its env_kw, e.g. to evaluate a policy in the env it was
+    trained in (results.json records the env keywords used). Raises ValueError on an unknown key."""
+    from endojax.env.navigation import NavigationConfig
+    from endojax.sim.guidewire import GuidewireConfig
+
+    kw = parse_overrides(overrides, field_names(NavigationConfig, GuidewireConfig), flag="--env-set",
+                         what="NavigationConfig / GuidewireConfig")
+    return dataclasses.replace(preset, env_kw=tuple({**dict(preset.env_kw), **kw}.items()))
 
 
 def write_json(path: Path, obj) -> None:

@@ -152,6 +152,27 @@ def test_command_line_overrides_reach_the_preset_and_the_trainer(monkeypatch, tm
     assert seen["config"].total_env_steps == preset.train.total_env_steps != 96
 
 
+def test_env_overrides_from_the_command_line(monkeypatch):
+    """--env-set KEY=VALUE replaces or joins the preset's make_env keywords (the env the scripts build and
+    record); an unknown key stops the script with the known ones listed."""
+    import argparse
+
+    ap = argparse.ArgumentParser()
+    E.add_common_args(ap)
+    made = {}
+    monkeypatch.setattr(E, "experiment_env", lambda preset, tree=None: made.setdefault("kw", dict(preset.env_kw)))
+    args = ap.parse_args(["--quick", "--no-cache", "--env-set", "action_noise_std=0.0",
+                          "--env-set", "friction_range=None", "--env-set", "initial_insertion_extra_mm=10.0"])
+    preset, env = E.setup(args)
+    base = dict(E.experiment_preset(True).env_kw)
+    assert base["action_noise_std"] == 0.05 and base["friction_range"] is not None  # what the flags replace
+    assert env == dict(preset.env_kw) == {**base, "action_noise_std": 0.0, "friction_range": None,
+                                           "initial_insertion_extra_mm": 10.0}
+    assert dict(E.experiment_preset(True).env_kw) == base  # the shared preset is untouched
+    with pytest.raises(SystemExit, match="unknown NavigationConfig / GuidewireConfig field 'noise'"):
+        E.setup(ap.parse_args(["--quick", "--no-cache", "--env-set", "noise=0.0"]))
+
+
 def test_nmpc_overrides_from_the_command_line():
     """--nmpc KEY=VALUE changes the experiments' NMPC on top of the preset's settings; unknown keys fail."""
     import argparse
