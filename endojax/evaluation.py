@@ -844,11 +844,12 @@ def setup(args):
 def with_env_overrides(preset: ExperimentPreset, overrides) -> ExperimentPreset:
     """`preset` with make_env keywords from "KEY=VALUE" strings (`--env-set`; NavigationConfig or
     GuidewireConfig fields) replacing or joining its env_kw, e.g. to evaluate a policy in the env it was
-    trained in (results.json records the env keywords used). Raises ValueError on an unknown key."""
+    trained in (results.json records the env keywords used). Raises ValueError on an unknown key and on
+    `targets` (the experiments' three targets are fixed: TARGETS)."""
     from endojax.env.navigation import NavigationConfig
     from endojax.sim.guidewire import GuidewireConfig
 
-    kw = parse_overrides(overrides, field_names(NavigationConfig, GuidewireConfig), flag="--env-set",
+    kw = parse_overrides(overrides, field_names(NavigationConfig, GuidewireConfig) - {"targets"}, flag="--env-set",
                          what="NavigationConfig / GuidewireConfig")
     return dataclasses.replace(preset, env_kw=tuple({**dict(preset.env_kw), **kw}.items()))
 

@@ -171,6 +171,8 @@ def test_env_overrides_from_the_command_line(monkeypatch):
     assert dict(E.experiment_preset(True).env_kw) == base  # the shared preset is untouched
     with pytest.raises(SystemExit, match="unknown NavigationConfig / GuidewireConfig field 'noise'"):
         E.setup(ap.parse_args(["--quick", "--no-cache", "--env-set", "noise=0.0"]))
+    with pytest.raises(SystemExit, match="field 'targets'"):  # fixed to E.TARGETS by experiment_env
+        E.setup(ap.parse_args(["--quick", "--no-cache", "--env-set", "targets=('lcca',)"]))
 
 
 def test_nmpc_overrides_from_the_command_line():
