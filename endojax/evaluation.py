@@ -773,6 +773,20 @@ def add_common_args(ap) -> None:
                          "<run-root>/<algo>/<target>/) instead of one policy for the three targets")
 
 
+def policy_env_differences(pol: LoadedPolicy, env, label: str = "policy") -> dict:
+    """Where the env a loaded policy was trained in (its policy.json provenance) differs from `env`:
+    `agents.train.env_config_differences`, also printed, since a policy evaluated in another env than its
+    own measures its robustness, not its training (e.g. the session-24 LCCA policy: 50/50 in its env, 21/30
+    with the experiments' randomisation)."""
+    from endojax.agents.train import describe_env, env_config_differences
+
+    diff = env_config_differences(pol.meta.get("provenance", {}).get("env", {}), describe_env(env))
+    if diff:
+        print(f"[{label}] evaluated in another env than it was trained in (trained -> now): "
+              + ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in diff.items()), flush=True)
+    return diff
+
+
 def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoint: Optional[str] = None):
     """(LoadedPolicy or None if its training is unfinished, provenance dict).
 
@@ -791,9 +805,12 @@ def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoi
                 raise ValueError(f"--per-target --checkpoint {checkpoint}: the targets' policies differ in network "
                                  f"or normalisation: {specs}")
             return pols, {"source": str(checkpoint), "trained_here": False, "per_target": True,
-                          "policy_folder": {t: str(p.folder) for t, p in pols.items()}}
+                          "policy_folder": {t: str(p.folder) for t, p in pols.items()},
+                          "env_differences": {t: policy_env_differences(p, env, f"{algorithm} [{t}]")
+                                              for t, p in pols.items()}}
         pol = load_policy_params(checkpoint)
-        return pol, {"source": str(checkpoint), "policy_folder": str(pol.folder), "trained_here": False}
+        return pol, {"source": str(checkpoint), "policy_folder": str(pol.folder), "trained_here": False,
+                     "env_differences": policy_env_differences(pol, env, algorithm)}
     root = Path(args.run_root or f"runs/experiments/{preset.name}")
     run_dir = root / algorithm
     budget = args.budget_s if args.budget_s is not None else preset.budget_s

@@ -131,6 +131,10 @@ def test_exported_policy_reproduces_training_time_actions(trained, tmp_path):
     meta = json.loads((from_run / "policy.json").read_text())
     assert meta["observation_normalization"]["enabled"] and meta["network"]["lstm_hidden"] == 32
     assert meta["action_limits"]["low"] == [-1.0, -1.0] and meta["endojax_version"]
+    # the env it was trained in, config fields included (evaluation.policy_env_differences reads them)
+    trained_env = json.loads((from_state / "policy.json").read_text())["provenance"]["env"]
+    assert meta["provenance"]["env"]["config"] == trained_env["config"] == ENV_INFO["config"]
+    assert ENV_INFO["config"]["v_max_mm_s"] == env.config.v_max_mm_s
     scale = meta["action_limits"]["physical"]["unit_action_scale"]
     np.testing.assert_allclose(scale, [15.0, 3.14], rtol=1e-6)  # the env's v mm/s, omega rad/s
     np.testing.assert_allclose(meta["observation_normalization"]["std"], np.asarray(state.obs_norm.std), rtol=1e-6)

@@ -175,6 +175,29 @@ def test_env_overrides_from_the_command_line(monkeypatch):
         E.setup(ap.parse_args(["--quick", "--no-cache", "--env-set", "targets=('lcca',)"]))
 
 
+def test_policy_env_differences_name_what_differs(quick_experiments, capsys):
+    """A loaded policy's training env (policy.json provenance: describe_env's config and wire) against the env
+    it is evaluated in: the fields that differ, printed; nothing for policies that recorded no config."""
+    import json
+    from pathlib import Path
+
+    from endojax.agents.train import describe_env
+
+    env = quick_experiments.env
+    info = describe_env(env)
+    assert info["config"]["max_steps"] == env.config.max_steps and info["wire"]["n_tip"] == env.wire.n_tip
+    trained = json.loads(json.dumps(info))
+    trained["config"]["action_noise_std"] = 0.0  # the quick preset's env has 0.05
+    trained["wire"]["n_tip"] = env.wire.n_tip + 1
+    pol = E.LoadedPolicy(None, {}, {"provenance": {"env": trained}}, Path("."))
+    diff = E.policy_env_differences(pol, env, "sac")
+    assert diff == {"config.action_noise_std": [0.0, 0.05], "wire.n_tip": [env.wire.n_tip + 1, env.wire.n_tip]}
+    assert "config.action_noise_std 0.0 -> 0.05" in capsys.readouterr().out
+    old = {k: v for k, v in info.items() if k not in ("config", "wire")}  # exported before the config was recorded
+    assert E.policy_env_differences(E.LoadedPolicy(None, {}, {"provenance": {"env": old}}, Path(".")), env) == {}
+    assert E.policy_env_differences(E.LoadedPolicy(None, {}, {"provenance": {"env": info}}, Path(".")), env) == {}
+
+
 def test_nmpc_overrides_from_the_command_line():
     """--nmpc KEY=VALUE changes the experiments' NMPC on top of the preset's settings; unknown keys fail."""
     import argparse

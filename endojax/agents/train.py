@@ -920,13 +920,31 @@ def hardware_description() -> dict:
 
 
 def describe_env(env: Env, name: Optional[str] = None) -> dict:
-    """Name, sizes and (if the env has `action_limits`) the physical scale of a unit action."""
+    """Name, sizes, (if the env has `action_limits`) the physical scale of a unit action, and (if the env
+    has them as dataclasses) its `config` and `wire` fields as JSON values: checkpoints, run folders and
+    exported policies then say which env a policy was trained in (`env_config_differences`)."""
     info = {"name": name or type(env).__name__,
             "observation_size": int(env.observation_size), "action_size": int(env.action_size)}
     limits = getattr(env, "action_limits", None)
     if limits is not None:
         info["action_limits"] = [float(x) for x in np.asarray(limits).ravel()]
+    for key in ("config", "wire"):
+        value = getattr(env, key, None)
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            info[key] = json.loads(json.dumps(dataclasses.asdict(value), default=str))
     return info
+
+
+def env_config_differences(trained: dict, now: dict) -> dict:
+    """{"config.<field>" or "wire.<field>": [trained value, value now]} where two describe_env dicts differ;
+    fields only one of them records are left out (older checkpoints record no config)."""
+    out = {}
+    for key in ("config", "wire"):
+        a, b = trained.get(key) or {}, now.get(key) or {}
+        for field in sorted(set(a) & set(b)):
+            if a[field] != b[field]:
+                out[f"{key}.{field}"] = [a[field], b[field]]
+    return out
 
 
 def summarize_episodes(per_episode: dict) -> dict:
