@@ -863,11 +863,9 @@ def with_env_overrides(preset: ExperimentPreset, overrides) -> ExperimentPreset:
     GuidewireConfig fields) replacing or joining its env_kw, e.g. to evaluate a policy in the env it was
     trained in (results.json records the env keywords used). Raises ValueError on an unknown key and on
     `targets` (the experiments' three targets are fixed: TARGETS)."""
-    from endojax.env.navigation import NavigationConfig
-    from endojax.sim.guidewire import GuidewireConfig
+    from endojax.env.navigation import parse_env_overrides
 
-    kw = parse_overrides(overrides, field_names(NavigationConfig, GuidewireConfig) - {"targets"}, flag="--env-set",
-                         what="NavigationConfig / GuidewireConfig")
+    kw = parse_env_overrides(overrides, exclude={"targets"})
     return dataclasses.replace(preset, env_kw=tuple({**dict(preset.env_kw), **kw}.items()))
 
 

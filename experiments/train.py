@@ -125,12 +125,10 @@ def _bank_env(**kw) -> Env:
 def parse_env_override(text: str) -> tuple[str, object]:
     """`--env-set KEY=VALUE` -> (key, Python literal or string); KEY a NavigationConfig or GuidewireConfig
     field, or make_env's `observation`."""
-    from endojax.env.navigation import NavigationConfig
-    from endojax.sim.guidewire import GuidewireConfig
+    from endojax.env.navigation import parse_env_overrides
 
     try:
-        fields = field_names(NavigationConfig, GuidewireConfig) | {"observation"}
-        return parse_override(text, fields, flag="--env-set", what="NavigationConfig / GuidewireConfig")
+        return next(iter(parse_env_overrides([text], extra={"observation"}).items()))
     except ValueError as e:
         raise SystemExit(str(e)) from None
 

@@ -450,6 +450,16 @@ class NavigationEnv(Env):
         ])
 
 
+def parse_env_overrides(items, *, extra=(), exclude=()) -> dict:
+    """`--env-set KEY=VALUE` strings -> make_env keywords (a later key wins): KEY a NavigationConfig or
+    GuidewireConfig field, plus `extra` and less `exclude` (names); ValueError naming the flag and the
+    known keys otherwise."""
+    from endojax.overrides import field_names, parse_overrides
+
+    fields = (field_names(NavigationConfig, GuidewireConfig) | set(extra)) - set(exclude)
+    return parse_overrides(items, fields, flag="--env-set", what="NavigationConfig / GuidewireConfig")
+
+
 def make_env(vessel_tree: VesselTree | None = None, observation: str = "state", image=None, detector=None,
              **overrides) -> Env:
     """A navigation env on `vessel_tree` (default: the shipped default arch), config overrides by keyword.
