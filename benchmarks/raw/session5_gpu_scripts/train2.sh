@@ -7,6 +7,8 @@
 # Run from the repository root with a 'git archive HEAD endojax experiments assets pyproject.toml benchmarks/nmpc_ipopt_reference.json' copy in gpu_src/ and carry [.whl].
 # Issue 6 full runs, call A/B: train (or resume) SAC, then DDPG (BUDGET and TMO per algorithm; e.g. BUDGET=230 TMO=270),
 # or one of them per call: ALGOS=sac / ALGOS=ddpg; per-algorithm boxes BUDGET_sac=300 TMO_sac=330 BUDGET_ddpg=200 TMO_ddpg=230.
+# Session 25 on an H100 (XLA_FLAGS= PERT=1 ENVSET=<the LCCA settings> ALGOS=sac, three calls: BUDGET_sac 370, 300, 250):
+# 1,441,792 env steps per target, 869 s in all (benchmarks/train_sac_per_target_nvidia-h100_session25.md).
 # Session 14 on an H100 (PERT=1 BUDGET_sac=450 TMO_sac=545 ALGOS=sac STEPS=3000000): 655,360 env steps per target
 # in 504 s (chunks of 131,072 steps, 80.7 s), then the timeout killed the budget-end checkpoints (only BCT's was
 # written: ~40 s per policy with the replay). The time box now stops before a chunk that would end past BUDGET
@@ -22,7 +24,10 @@ export PYTHONPATH=/tmp/site:$PWD/gpu_src:$PWD/gpu_src/experiments PYTHONUNBUFFER
 # Sequential by default: side by side (PAR=1) each ran 2.2k env steps/s on an H200 (session 9), where one run
 # of the same sizes alone ran 9.9k: two processes time-sliced on one GPU lost over half the total throughput.
 PAR=${PAR:-0}
-export XLA_FLAGS=--xla_gpu_autotune_level=0 XLA_PYTHON_CLIENT_MEM_FRACTION=$([ $PAR = 1 ] && echo 0.45 || echo 0.85)
+# XLA_FLAGS as given, else empty: XLA's GEMM autotuning on. Session 25 (H100): chunks of 131,072 env steps per
+# target took 44.9 s with autotuning against 80.7 s with --xla_gpu_autotune_level=0 (the default of sessions 6-24),
+# compile time the same (benchmarks/train_autotune_nvidia-h100_session25.md).
+export XLA_FLAGS=${XLA_FLAGS-} XLA_PYTHON_CLIENT_MEM_FRACTION=$([ $PAR = 1 ] && echo 0.45 || echo 0.85)
 ROOT=$PWD
 O=$OUT; OUT=/tmp/train2_out
 mkdir -p $ROOT/.jax_cache $ROOT/runs/experiments/full $OUT/r
