@@ -385,9 +385,12 @@ def train_with_budget(env, config, run_dir: str | Path, *, budget_s: Optional[fl
     `agents.train.time_box_allows_next_chunk`); the final evaluation and checkpoint come after.
     trainer_eval=True runs `endojax.agents.train.train` (metrics.jsonl, TensorBoard, its own
     evaluation and summary.json); False runs only the trainer's jitted chunks and its checkpoints
-    (same format, `--resume`-compatible), which saves compiling the trainer's two evaluation
-    programs: the quick CPU runs use it, the experiments evaluate with their own rollouts anyway.
-    Returns {"finished", "env_steps", "checkpoint", "wall_clock_s" (this call), "summary"}.
+    (same format, `--resume`-compatible), and the deterministic evaluation only when
+    `config.eval_every_chunks` > 0 (then every that many chunks and at the end of the call, keeping
+    `best_policy/` with `config.keep_best`; no random-policy evaluation, no summary): the quick CPU runs
+    use it with no evaluation, the experiments' full runs with it (`_run_chunks`).
+    Returns {"finished", "env_steps", "checkpoint", "wall_clock_s" (this call), "summary"} (and
+    "best_policy" with trainer_eval=False).
     A run that already reached its total is not touched.
     """
     from endojax.agents import checkpoint as ckpt
@@ -427,24 +430,46 @@ def _train_chunks(env, config, run_dir: Path, latest, offset: float, budget_s, e
     if latest is not None:
         state, _ = ckpt.restore_checkpoint(latest, state, config=config, env_info=env_info)
         state = trainer.place(state)
+    def evaluate(s):
+        return [jax.device_get(trainer.evaluate(s.agent.params, s.obs_norm, config.eval_seed))]
+
     return _run_chunks(trainer.chunk, state, [Path(run_dir)], [env_info], config, offset, budget_s, t0,
-                       stacked=False)[0]
+                       stacked=False, evaluate=evaluate, trainer=trainer, resume=latest is not None)[0]
 
 
 def _run_chunks(chunk, state, folders: list, env_infos: list, config, offset: float, budget_s, t0,
-                stacked: bool) -> list:
+                stacked: bool, evaluate=None, trainer=None, resume: bool = False) -> list:
     """Chunks until total env steps or budget; each member's metrics.jsonl and checkpoints in its folder.
 
     stacked: `state` carries a leading member axis (a vmapped population), else it is one run.
-    Returns one train_with_budget-style dict per folder.
+    evaluate: state -> one per-episode dict per member (the trainer's deterministic evaluation), run every
+    `config.eval_every_chunks` chunks and once more at the end of the call (0: never); each member's
+    "eval" records go to its metrics.jsonl and, with `config.keep_best`, its best policy so far to
+    <folder>/best_policy/ (`agents.train.export_if_best`; `trainer` is the `make_train` result; a
+    resumed run (`resume`) keeps the best of its earlier calls).
+    Returns one train_with_budget-style dict per folder ("best_policy": its folder, or None).
     """
     from endojax.agents import checkpoint as ckpt
     from endojax.agents.seeds import unstack
-    from endojax.agents.train import time_box_allows_next_chunk
+    from endojax.agents.train import export_if_best, kept_best_score, summarize_episodes, time_box_allows_next_chunk
 
     member = unstack if stacked else (lambda tree, i: tree)
     for f in folders:
         f.mkdir(parents=True, exist_ok=True)
+    eval_every = max(int(config.eval_every_chunks), 0) if evaluate is not None else 0
+    best_dirs = [f / "best_policy" for f in folders] if eval_every and config.keep_best else []
+    best = [kept_best_score(d) if resume else None for d in best_dirs]  # (a fresh run replaces a stale best)
+    evaluated_at = None
+
+    def run_eval(state, wall):
+        nonlocal evaluated_at
+        evaluated_at = steps(state)
+        for i, (log, per_ep) in enumerate(zip(logs, evaluate(state))):
+            rec = {"kind": "eval", "env_steps": evaluated_at, "wall_clock_s": wall, **summarize_episodes(per_ep)}
+            log.write(json.dumps(rec) + "\n")
+            log.flush()
+            if best_dirs:
+                best[i] = export_if_best(best_dirs[i], best[i], member(state, i), rec, trainer, env_info=env_infos[i])
 
     def save(state):
         return [ckpt.save_checkpoint(f, member(state, i), config=config, env_info=info,
@@ -457,6 +482,7 @@ def _run_chunks(chunk, state, folders: list, env_infos: list, config, offset: fl
 
     total = int(config.total_env_steps)
     every = max(int(config.checkpoint_every_chunks), 0)
+    per_chunk = config.env_steps_per_chunk
     n_chunks = 0
     logs = [open(f / "metrics.jsonl", "a") for f in folders]
     try:
@@ -469,16 +495,23 @@ def _run_chunks(chunk, state, folders: list, env_infos: list, config, offset: fl
                 log.write(json.dumps(_chunk_log(member(m, i), dt, wall)) + "\n")
                 log.flush()
             n_chunks += 1
+            # (by the run's chunk index, as `train`: the same schedule across resumed calls)
+            if eval_every and (steps(state) // per_chunk) % eval_every == 0:
+                run_eval(state, offset + time.perf_counter() - t0)
             if not time_box_allows_next_chunk(time.perf_counter() - t0, dt, budget_s):
                 break
             if every and n_chunks % every == 0 and steps(state) < total:
                 save(state)
+        if eval_every and evaluated_at != steps(state):  # the policy the call ends with is a candidate too
+            run_eval(state, offset + time.perf_counter() - t0)
     finally:
         for log in logs:
             log.close()
     paths = save(state)
     return [{"finished": steps(state) >= total, "env_steps": steps(state), "checkpoint": str(p),
-             "wall_clock_s": time.perf_counter() - t0, "summary": None} for p in paths]
+             "wall_clock_s": time.perf_counter() - t0, "summary": None,
+             "best_policy": str(best_dirs[i]) if best_dirs and best[i] is not None else None}
+            for i, p in enumerate(paths)]
 
 
 def make_targets_train(env, config, targets):
@@ -498,15 +531,17 @@ def train_targets_with_budget(env, config, run_dir: str | Path, targets, *, budg
     `agents.seeds.make_variant_train` with `env.with_target_ids`: member t draws only target t; every
     member has the same config and initial key. Each folder is a standard run folder (checkpoints,
     metrics.jsonl; `load_policy_params` and `export_policy` work on it), named by target.
-    Resumes from the newest checkpoint every target has; time-boxed as train_with_budget
-    (trainer_eval=False: no trainer evaluation). Returns {target: train_with_budget's dict}.
+    Resumes from the newest checkpoint every target has; time-boxed as train_with_budget with
+    trainer_eval=False: each member's deterministic evaluation on its own target every
+    `config.eval_every_chunks` chunks and at the end of each call (0: none), and with `config.keep_best`
+    each target's best policy in <target>/best_policy/. Returns {target: train_with_budget's dict}.
     trainer: `make_targets_train(env, config, targets)` (total_env_steps may differ), built once
     for several calls in one process: they then trace and compile once (a second build in the same
     process traces anew and misses the compilation cache, as JAX numbers the inner functions of a
     second trace differently).
     """
     from endojax.agents import checkpoint as ckpt
-    from endojax.agents.seeds import common_checkpoints, restore_members
+    from endojax.agents.seeds import common_checkpoints, restore_members, unstack
     from endojax.agents.train import describe_env
 
     targets = tuple(targets)
@@ -537,7 +572,12 @@ def train_targets_with_budget(env, config, run_dir: str | Path, targets, *, budg
     offset = 0.0
     if held[0] is not None:
         state, offset = restore_members(state, held, [config] * len(held), infos)
-    res = _run_chunks(st.chunk, state, folders, infos, config, offset, budget_s, t0, stacked=True)
+    def evaluate(s):  # (each member on its own target's episodes)
+        per_ep = jax.device_get(st.evaluate(s))
+        return [unstack(per_ep, i) for i in range(len(targets))]
+
+    res = _run_chunks(st.chunk, state, folders, infos, config, offset, budget_s, t0, stacked=True,
+                      evaluate=evaluate, trainer=st.trainer, resume=held[0] is not None)
     return dict(zip(targets, res))
 
 
@@ -695,11 +735,13 @@ def _presets() -> dict:
         # stagger_episode_starts: the first full run's 2048 envs reset together and its logged success
         # swung 20% <-> 95% between chunks (docs/experiments.md).
         train=train_preset("gpu", num_envs=2048, episode_length=200, replay_capacity_episodes=20_000,
-                           total_env_steps=3_000_000, eval_episodes=50, eval_every_chunks=10,
+                           total_env_steps=3_000_000, eval_episodes=50, eval_every_chunks=2,
                            checkpoint_every_chunks=8, stagger_episode_starts=True),
         episodes=50, rollouts=20, block=600, lambdas=tuple(round(0.1 * i, 1) for i in range(11)),
-        # trainer_eval=False: the trainer's two evaluation programs would add minutes of GPU compile
-        # per algorithm; the experiments evaluate with their own rollouts (metrics.jsonl is still written).
+        # trainer_eval=False: no random-policy evaluation and no summary (the experiments evaluate with their
+        # own rollouts); the deterministic evaluation every 2 chunks (262k env steps) keeps each run's best
+        # policy, which the experiments then use (`policy_source`): in session 25 the per-target LCCA policy
+        # succeeded in 99.9% of its sampled training episodes at the end but 0/20 deterministically (path 0.95).
         # The fast solver (NMPCConfig.fast: warm start only, 15 iterations), which docs/nmpc.md names for
         # rollouts. Against the accurate default, the first full run's SAC policy on CPU (6 episodes each,
         # lambda 0.1): LSA 6/6 both, 68-78 steps against 62-76; LCCA 0/6 both, no failure and path ratio 0.73
@@ -799,18 +841,23 @@ def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoi
     per_target = bool(getattr(args, "per_target", False))
     if checkpoint:
         if per_target:
-            pols = {t: load_policy_params(Path(checkpoint) / t) for t in TARGETS}
+            src = {t: policy_source(Path(checkpoint) / t) for t in TARGETS}
+            pols = {t: load_policy_params(src[t][0]) for t in TARGETS}
             specs = {t: p.spec for t, p in pols.items()}
             if len(set(specs.values())) > 1:  # (one compiled rollout program serves all targets)
                 raise ValueError(f"--per-target --checkpoint {checkpoint}: the targets' policies differ in network "
                                  f"or normalisation: {specs}")
+            _say_selected(algorithm, {t: sel for t, (_, sel) in src.items()})
             return pols, {"source": str(checkpoint), "trained_here": False, "per_target": True,
                           "policy_folder": {t: str(p.folder) for t, p in pols.items()},
+                          "selected": {t: sel for t, (_, sel) in src.items()},
                           "env_differences": {t: policy_env_differences(p, env, f"{algorithm} [{t}]")
                                               for t, p in pols.items()}}
-        pol = load_policy_params(checkpoint)
+        path, sel = policy_source(checkpoint)
+        pol = load_policy_params(path)
+        _say_selected(algorithm, {"": sel})
         return pol, {"source": str(checkpoint), "policy_folder": str(pol.folder), "trained_here": False,
-                     "env_differences": policy_env_differences(pol, env, algorithm)}
+                     "selected": sel, "env_differences": policy_env_differences(pol, env, algorithm)}
     root = Path(args.run_root or f"runs/experiments/{preset.name}")
     run_dir = root / algorithm
     budget = args.budget_s if args.budget_s is not None else preset.budget_s
@@ -834,12 +881,41 @@ def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoi
     if not t["finished"]:
         return None, info
     if per_target:
+        # (the final policy is exported to <target>/policy either way, as the device scripts send it back)
         pols = {k: load_policy_params(runs[k]["checkpoint"], export_dir=run_dir / k / "policy") for k in TARGETS}
+        src = {k: policy_source(run_dir / k) for k in TARGETS}
+        pols = {k: pols[k] if sel["selected"] == "final" else load_policy_params(path) for k, (path, sel) in src.items()}
         info["policy_folder"] = {k: str(p.folder) for k, p in pols.items()}
+        info["selected"] = {k: sel for k, (_, sel) in src.items()}
+        _say_selected(algorithm, info["selected"])
         return pols, info
     pol = load_policy_params(t["checkpoint"], export_dir=run_dir / "policy")
-    info["policy_folder"] = str(pol.folder)
+    path, sel = policy_source(run_dir)
+    pol = pol if sel["selected"] == "final" else load_policy_params(path)
+    info.update(policy_folder=str(pol.folder), selected=sel)
+    _say_selected(algorithm, {"": sel})
     return pol, info
+
+
+def policy_source(folder: str | Path) -> tuple[Path, dict]:
+    """(what to load, how it was chosen) for a policy, checkpoint or run folder: a run folder's
+    `best_policy/` (`TrainConfig.keep_best`: the policy of its best deterministic evaluation) when it has
+    one, else the folder itself (its final policy). The dict: {"selected": "best_policy" or "final"} and,
+    for the best, the evaluation that chose it (env_steps, success_rate, return_mean, path_ratio_mean)."""
+    folder = Path(folder)
+    best = folder / "best_policy"
+    if (best / "policy.json").exists() and (best / "best.json").exists():
+        rec = json.loads((best / "best.json").read_text())
+        keys = ("env_steps", "success_rate", "return_mean", "path_ratio_mean", "episodes")
+        return best, {"selected": "best_policy", **{k: rec[k] for k in keys if k in rec}}
+    return folder, {"selected": "final"}
+
+
+def _say_selected(algorithm: str, selected: dict) -> None:
+    for name, sel in selected.items():
+        if sel["selected"] == "best_policy":
+            print(f"[{algorithm}{' ' + name if name else ''}] the kept best policy: {sel.get('env_steps')} env steps, "
+                  f"deterministic success {sel.get('success_rate', float('nan')):.2f} at its evaluation", flush=True)
 
 
 def setup(args):

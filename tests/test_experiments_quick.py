@@ -156,3 +156,25 @@ def test_per_target_checkpoints_of_different_networks_are_refused(run_root, tmp_
     args = argparse.Namespace(per_target=True)
     with pytest.raises(ValueError, match="differ in network"):
         E.provide_policy("sac", args, E.experiment_preset(True), None, str(folder))
+
+
+def test_a_kept_best_policy_is_the_one_evaluated(run_root, tmp_path, quick_experiments):
+    """A run folder with `best_policy/` (TrainConfig.keep_best: its best deterministic evaluation) is evaluated
+    with that policy, a folder without one with its final policy, and the provenance says which."""
+    import argparse
+
+    folder = tmp_path / "with_best"
+    chosen = {"env_steps": 123, "success_rate": 0.5, "return_mean": 1.0}
+    for t in E.TARGETS:
+        (folder / t).mkdir(parents=True)
+        (folder / t / "policy").symlink_to(run_root / "sac" / "policy")
+        if t != "lsa":
+            (folder / t / "best_policy").mkdir()
+            for f in ("policy.json", "params.msgpack"):
+                (folder / t / "best_policy" / f).symlink_to(run_root / "sac" / "policy" / f)
+            (folder / t / "best_policy" / "best.json").write_text(json.dumps({**chosen, "obs_norm_state": {}}))
+    args = argparse.Namespace(per_target=True)
+    pols, prov = E.provide_policy("sac", args, E.experiment_preset(True), quick_experiments.env, str(folder))
+    assert pols["bct"].folder == folder / "bct" / "best_policy" and pols["lsa"].folder == folder / "lsa" / "policy"
+    assert prov["selected"]["bct"] == {"selected": "best_policy", **chosen}
+    assert prov["selected"]["lsa"] == {"selected": "final"}

@@ -99,6 +99,7 @@ def export_policy(
     *,
     trainer=None,
     action_limits: Optional[dict] = None,
+    env_info: Optional[dict] = None,
 ) -> Path:
     """Write a policy folder to `out_dir` and return its path.
 
@@ -110,6 +111,8 @@ def export_policy(
       action_limits: optional physical meaning of the [-1, 1] actions, e.g.
         {"v_insert_mm_s": 35.0, "omega_rad_s": 3.14}; recorded as is. By default the
         environment's `action_limits` (physical scale of a unit action), if it has one.
+      env_info: with a TrainState, the env description to record (`agents.train.describe_env`;
+        default that of `trainer.env`: a population member trained on a variant passes its own).
     """
     from endojax.agents import checkpoint as ckpt
 
@@ -136,7 +139,7 @@ def export_policy(
         from endojax.agents.train import describe_env
 
         net_dict = trainer.network_config.to_dict()
-        provenance = {"env": describe_env(trainer.env),
+        provenance = {"env": env_info if env_info is not None else describe_env(trainer.env),
                       "env_steps": int(state.env_steps), "algorithm": trainer.config.algorithm,
                       "normalize_observations": trainer.config.normalize_observations}
     if action_limits is None and "action_limits" in provenance["env"]:

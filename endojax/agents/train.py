@@ -1127,23 +1127,12 @@ def train(
         return rec
 
     best_dir = run_dir / "best_policy" if run_dir is not None and config.keep_best and not multi_process else None
-    best_score = _best_score(best_dir) if resume else None  # (a fresh run replaces a stale best)
+    best_score = kept_best_score(best_dir) if resume else None  # (a fresh run replaces a stale best)
 
     def keep_if_best(state, rec):
         nonlocal best_score
-        if best_dir is None or "success_rate" not in rec:
-            return
-        score = (rec["success_rate"], rec.get("return_mean", -math.inf))
-        if best_score is None or score > best_score:
-            from endojax.agents.policy import export_policy
-
-            export_policy(state, best_dir, trainer=trainer)
-            # (the statistics themselves, not the exported mean and std: a held-out evaluation of the
-            # kept policy then runs exactly as it did when it was picked)
-            norm = jax.device_get(state.obs_norm)
-            stats = {f: np.asarray(getattr(norm, f)).tolist() for f in ("count", "mean", "m2")}
-            (best_dir / "best.json").write_text(json.dumps({**rec, "obs_norm_state": stats}, indent=1))
-            best_score = score
+        if best_dir is not None:
+            best_score = export_if_best(best_dir, best_score, state, rec, trainer)
 
     def save(state, wall):
         if run_dir is not None and not multi_process:
@@ -1204,12 +1193,34 @@ def train(
 _BEST_KEYS = ("env_steps", "wall_clock_s", "success_rate", "return_mean", "path_ratio_mean", "length_mean")
 
 
-def _best_score(best_dir: Optional[Path]) -> Optional[tuple]:
+def kept_best_score(best_dir: Optional[Path]) -> Optional[tuple]:
     """(success rate, return) of the evaluation kept in best_dir/best.json, or None."""
     if best_dir is None or not (best_dir / "best.json").exists():
         return None
     rec = json.loads((best_dir / "best.json").read_text())
     return rec["success_rate"], rec.get("return_mean", -math.inf)
+
+
+def export_if_best(best_dir: Path, best_score: Optional[tuple], state: TrainState, rec: dict, trainer: Trainer,
+                   env_info: Optional[dict] = None) -> Optional[tuple]:
+    """`TrainConfig.keep_best`: exports `state`'s policy to best_dir, with best.json (the evaluation record
+    `rec` and the observation statistics), when `rec` scores above `best_score` (success rate, then return;
+    None: nothing kept yet). Returns the best score after `rec`. env_info: the env description the policy
+    records (default: `describe_env(trainer.env)`; a population member passes its own)."""
+    if "success_rate" not in rec:
+        return best_score
+    score = (rec["success_rate"], rec.get("return_mean", -math.inf))
+    if best_score is not None and score <= best_score:
+        return best_score
+    from endojax.agents.policy import export_policy
+
+    export_policy(state, best_dir, trainer=trainer, env_info=env_info)
+    # (the statistics themselves, not the exported mean and std: a held-out evaluation of the
+    # kept policy then runs exactly as it did when it was picked)
+    norm = jax.device_get(state.obs_norm)
+    stats = {f: np.asarray(getattr(norm, f)).tolist() for f in ("count", "mean", "m2")}
+    (best_dir / "best.json").write_text(json.dumps({**rec, "obs_norm_state": stats}, indent=1))
+    return score
 
 
 def _best_summary(trainer: Trainer, state: TrainState, best_dir: Path, heldout_seed: int) -> dict:

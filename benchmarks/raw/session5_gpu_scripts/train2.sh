@@ -60,7 +60,7 @@ for a in ${ALGOS:-sac ddpg}; do
 done
 wait
 # Here: cat pol.tgz.* | tar -xzf - -C runs/gpu_policies (then eval3.sh with carry runs/gpu_policies).
-(cd $ROOT/runs/experiments/full && tar -cf - $(ls -d */policy */*/policy */metrics.jsonl */*/metrics.jsonl 2>/dev/null) | gzip -1 | split -b 15000000 - $O/pol.tgz.)
+(cd $ROOT/runs/experiments/full && tar -cf - $(ls -d */policy */*/policy */best_policy */*/best_policy */metrics.jsonl */*/metrics.jsonl 2>/dev/null) | gzip -1 | split -b 15000000 - $O/pol.tgz.)
 ls -la $O; ls -la $ROOT/runs/experiments/full/*/
 cat $OUT/r/gpu.txt
 tar -czf $O/logs.tgz -C $OUT r
