@@ -430,6 +430,7 @@ def _train_chunks(env, config, run_dir: Path, latest, offset: float, budget_s, e
     if latest is not None:
         state, _ = ckpt.restore_checkpoint(latest, state, config=config, env_info=env_info)
         state = trainer.place(state)
+
     def evaluate(s):
         return [jax.device_get(trainer.evaluate(s.agent.params, s.obs_norm, config.eval_seed))]
 
@@ -572,6 +573,7 @@ def train_targets_with_budget(env, config, run_dir: str | Path, targets, *, budg
     offset = 0.0
     if held[0] is not None:
         state, offset = restore_members(state, held, [config] * len(held), infos)
+
     def evaluate(s):  # (each member on its own target's episodes)
         per_ep = jax.device_get(st.evaluate(s))
         return [unstack(per_ep, i) for i in range(len(targets))]
@@ -833,7 +835,9 @@ def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoi
     """(LoadedPolicy or None if its training is unfinished, provenance dict).
 
     With `checkpoint` the policy is loaded; otherwise <run-root>/<algorithm> is trained or resumed
-    (time-boxed by --budget-s) and loaded once it has reached its total env steps.
+    (time-boxed by --budget-s) and loaded once it has reached its total env steps. A run folder's kept
+    best policy (`best_policy/`) is loaded in place of its final one (`policy_source`; provenance
+    "selected" says which, and printed).
     With --per-target: ({target: LoadedPolicy} or None, provenance), one policy per target from
     <run-root>/<algorithm>/<target>/ (trained together by `train_targets_with_budget`); a
     `checkpoint` is then a folder holding one policy (or run) folder per target.
