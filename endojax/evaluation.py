@@ -483,7 +483,7 @@ def _run_chunks(chunk, state, folders: list, env_infos: list, config, offset: fl
 
     total = int(config.total_env_steps)
     every = max(int(config.checkpoint_every_chunks), 0)
-    per_chunk = config.env_steps_per_chunk
+    per_chunk = config.env_steps_per_chunk if eval_every else None
     n_chunks = 0
     logs = [open(f / "metrics.jsonl", "a") for f in folders]
     try:
