@@ -225,3 +225,68 @@ def test_train_cli_presets_and_overrides(capsys):
     line = cli.best_line({"policy_dir": "r/best_policy", "selected_by": sel, "is_final": False, "heldout_seed": 7,
                           "heldout": {"success_rate": 0.9}, "final_heldout": {"success_rate": 0.0}})
     assert line.endswith("(seed 7): success 0.90, the final policy 0.00")
+
+
+def test_chunk_runs_keep_the_best_policy_of_a_run_and_of_each_member(toy, tmp_path):
+    """The experiments' chunk-only training (`evaluation._run_chunks`: the full preset's runs and the
+    per-target populations) evaluates every `eval_every_chunks` chunks and at the end of each call, and
+    keeps `best_policy/` as `train` does: for one run, across a resumed call, and for each member of a
+    vmapped population with its own env description; `evaluation.policy_source` then picks it."""
+    import time
+
+    from endojax import evaluation as E
+    from endojax.agents import checkpoint as ckpt
+    from endojax.agents.policy import load_policy
+    from endojax.agents.seeds import make_seed_train, unstack
+    from endojax.agents.train import describe_env
+
+    env, config, trainer = toy
+    per = config.env_steps_per_chunk
+    info = describe_env(env, "toy")
+    # (the run's config differs from the trainer's only where _run_chunks reads it: the compiled chunk is shared)
+    cfg = config.replace(eval_every_chunks=2, checkpoint_every_chunks=0, keep_best=True)
+
+    def evaluate(s):
+        return [jax.device_get(trainer.evaluate(s.agent.params, s.obs_norm, cfg.eval_seed))]
+
+    def records(folder, kind):
+        recs = [json.loads(x) for x in (folder / "metrics.jsonl").read_text().splitlines()]
+        return [r for r in recs if r["kind"] == kind]
+
+    def top(evals):
+        best = max(evals, key=lambda r: (r["success_rate"], r["return_mean"]))
+        return best["success_rate"], best["return_mean"]
+
+    run = tmp_path / "one"
+    first = E._run_chunks(trainer.chunk, trainer.init(jax.random.PRNGKey(0)), [run], [info],
+                          cfg.replace(total_env_steps=3 * per), 0.0, None, time.perf_counter(), stacked=False,
+                          evaluate=evaluate, trainer=trainer)[0]
+    # chunk 2 by the schedule, chunk 3 as the call's end
+    assert [r["env_steps"] for r in records(run, "eval")] == [2 * per, 3 * per]
+    state, _ = ckpt.restore_checkpoint(first["checkpoint"], trainer.init(jax.random.PRNGKey(0)), config=cfg, env_info=info)
+    E._run_chunks(trainer.chunk, state, [run], [info], cfg.replace(total_env_steps=5 * per), 0.0, None,
+                  time.perf_counter(), stacked=False, evaluate=evaluate, trainer=trainer, resume=True)
+    evals = records(run, "eval")
+    assert [r["env_steps"] for r in evals] == [2 * per, 3 * per, 4 * per, 5 * per]
+    kept = json.loads((run / "best_policy" / "best.json").read_text())
+    assert (kept["success_rate"], kept["return_mean"]) == top(evals)  # over both calls
+    assert load_policy(run / "best_policy").meta["provenance"]["env_steps"] == kept["env_steps"]
+    assert E.policy_source(run) == (run / "best_policy", {"selected": "best_policy", **{
+        k: kept[k] for k in ("env_steps", "success_rate", "return_mean", "path_ratio_mean", "episodes")}})
+
+    # a population of two: each member evaluated on its own and its policy recording its own env description
+    st = make_seed_train(env, config, (0, 1), trainer=trainer)
+    folders, infos = [tmp_path / "m0", tmp_path / "m1"], [describe_env(env, "toy [m0]"), describe_env(env, "toy [m1]")]
+
+    def evaluate_members(s):
+        per_ep = jax.device_get(st.evaluate(s))
+        return [unstack(per_ep, i) for i in range(2)]
+
+    res = E._run_chunks(st.chunk, st.init(), folders, infos, cfg.replace(total_env_steps=2 * per, eval_every_chunks=1),
+                        0.0, None, time.perf_counter(), stacked=True, evaluate=evaluate_members, trainer=trainer)
+    for f, i, r in zip(folders, infos, res):
+        kept = json.loads((f / "best_policy" / "best.json").read_text())
+        assert (kept["success_rate"], kept["return_mean"]) == top(records(f, "eval"))
+        assert r["best_policy"] == str(f / "best_policy")
+        assert load_policy(f / "best_policy").meta["provenance"]["env"]["name"] == i["name"]
+    assert records(folders[0], "eval") != records(folders[1], "eval")  # (two seeds, two policies)

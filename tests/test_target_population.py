@@ -1,8 +1,6 @@
 """One policy per target, trained together (`evaluation.train_targets_with_budget`, built on
 `agents.seeds.make_variant_train` and `NavigationEnv.with_target_ids`): each member's environments
 draw only its target, each target gets a standard run folder, and a second call resumes them.
-Each member is evaluated deterministically on its own target after every chunk, and keeps its best
-policy (`best_policy/`), which the experiments then load (`evaluation.policy_source`).
 
 On the quick experiment env (7-segment wire) with two targets, two chunks and then a third, every
 call with one trainer (`make_targets_train`: traced and compiled once).
@@ -25,13 +23,7 @@ NAME = "NavigationEnv(test)"
 def quick():
     preset = E.experiment_preset(True)
     env = E.experiment_env(preset)
-    # (the quick preset evaluates never; here after every chunk, on 2 episodes)
-    return env, preset.train_config("sac").replace(eval_every_chunks=1, eval_episodes=2, keep_best=True)
-
-
-def _records(folder, kind):
-    recs = [json.loads(x) for x in (folder / "metrics.jsonl").read_text().splitlines()]
-    return [r for r in recs if r["kind"] == kind]
+    return env, preset.train_config("sac")
 
 
 def _leaves(folder):
@@ -73,25 +65,10 @@ def test_each_target_trains_its_own_policy_and_resumes(quick, tmp_path):
     more = run(3)
     assert all(r["env_steps"] == 3 * chunk for r in more.values())
     for t in TARGETS:
-        assert [r["env_steps"] for r in _records(tmp_path / t, "train")] == [chunk, 2 * chunk, 3 * chunk]
-        # one deterministic evaluation per chunk (none repeated at a call's end)
-        evals = _records(tmp_path / t, "eval")
-        assert [r["env_steps"] for r in evals] == [chunk, 2 * chunk, 3 * chunk]
-        assert all(r["episodes"] == 2 and np.isfinite(r["return_mean"]) for r in evals)
-        # the kept policy is that of the best evaluation (success, then return), across the resumed call
-        best = json.loads((tmp_path / t / "best_policy" / "best.json").read_text())
-        top = max(evals, key=lambda r: (r["success_rate"], r["return_mean"]))
-        assert (best["success_rate"], best["return_mean"]) == (top["success_rate"], top["return_mean"])
-        assert more[t]["best_policy"] == str(tmp_path / t / "best_policy")
-        kept = E.load_policy_params(tmp_path / t / "best_policy")
-        assert kept.meta["provenance"]["env"]["name"] == f"{NAME} [{t}]"
-        assert kept.meta["provenance"]["env_steps"] == best["env_steps"]
-        path, sel = E.policy_source(tmp_path / t)
-        assert path == tmp_path / t / "best_policy" and sel["selected"] == "best_policy"
-        assert sel["env_steps"] == best["env_steps"]
+        recs = [json.loads(x) for x in (tmp_path / t / "metrics.jsonl").read_text().splitlines()]
+        assert [r["env_steps"] for r in recs] == [chunk, 2 * chunk, 3 * chunk]
     pol = E.load_policy_params(tmp_path / "lsa")
     assert pol.spec.gaussian
-    assert E.policy_source(tmp_path / "lsa" / "checkpoints") == (tmp_path / "lsa" / "checkpoints", {"selected": "final"})
 
     # a folder set where one target lost its checkpoints is refused, not silently restarted
     for p in ckpt.list_checkpoints(tmp_path / "lsa"):
