@@ -845,21 +845,18 @@ def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoi
     per_target = bool(getattr(args, "per_target", False))
     if checkpoint:
         if per_target:
-            src = {t: policy_source(Path(checkpoint) / t) for t in TARGETS}
-            pols = {t: load_policy_params(src[t][0]) for t in TARGETS}
+            chosen = {t: _selected_policy(Path(checkpoint) / t, f"{algorithm} {t}") for t in TARGETS}
+            pols = {t: p for t, (p, _) in chosen.items()}
             specs = {t: p.spec for t, p in pols.items()}
             if len(set(specs.values())) > 1:  # (one compiled rollout program serves all targets)
                 raise ValueError(f"--per-target --checkpoint {checkpoint}: the targets' policies differ in network "
                                  f"or normalisation: {specs}")
-            _say_selected(algorithm, {t: sel for t, (_, sel) in src.items()})
             return pols, {"source": str(checkpoint), "trained_here": False, "per_target": True,
                           "policy_folder": {t: str(p.folder) for t, p in pols.items()},
-                          "selected": {t: sel for t, (_, sel) in src.items()},
+                          "selected": {t: sel for t, (_, sel) in chosen.items()},
                           "env_differences": {t: policy_env_differences(p, env, f"{algorithm} [{t}]")
                                               for t, p in pols.items()}}
-        path, sel = policy_source(checkpoint)
-        pol = load_policy_params(path)
-        _say_selected(algorithm, {"": sel})
+        pol, sel = _selected_policy(checkpoint, algorithm)
         return pol, {"source": str(checkpoint), "policy_folder": str(pol.folder), "trained_here": False,
                      "selected": sel, "env_differences": policy_env_differences(pol, env, algorithm)}
     root = Path(args.run_root or f"runs/experiments/{preset.name}")
@@ -886,18 +883,14 @@ def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoi
         return None, info
     if per_target:
         # (the final policy is exported to <target>/policy either way, as the device scripts send it back)
-        pols = {k: load_policy_params(runs[k]["checkpoint"], export_dir=run_dir / k / "policy") for k in TARGETS}
-        src = {k: policy_source(run_dir / k) for k in TARGETS}
-        pols = {k: pols[k] if sel["selected"] == "final" else load_policy_params(path) for k, (path, sel) in src.items()}
+        chosen = {k: _selected_policy(run_dir / k, f"{algorithm} {k}", load_policy_params(
+            runs[k]["checkpoint"], export_dir=run_dir / k / "policy")) for k in TARGETS}
+        pols = {k: p for k, (p, _) in chosen.items()}
         info["policy_folder"] = {k: str(p.folder) for k, p in pols.items()}
-        info["selected"] = {k: sel for k, (_, sel) in src.items()}
-        _say_selected(algorithm, info["selected"])
+        info["selected"] = {k: sel for k, (_, sel) in chosen.items()}
         return pols, info
-    pol = load_policy_params(t["checkpoint"], export_dir=run_dir / "policy")
-    path, sel = policy_source(run_dir)
-    pol = pol if sel["selected"] == "final" else load_policy_params(path)
+    pol, sel = _selected_policy(run_dir, algorithm, load_policy_params(t["checkpoint"], export_dir=run_dir / "policy"))
     info.update(policy_folder=str(pol.folder), selected=sel)
-    _say_selected(algorithm, {"": sel})
     return pol, info
 
 
@@ -915,11 +908,15 @@ def policy_source(folder: str | Path) -> tuple[Path, dict]:
     return folder, {"selected": "final"}
 
 
-def _say_selected(algorithm: str, selected: dict) -> None:
-    for name, sel in selected.items():
-        if sel["selected"] == "best_policy":
-            print(f"[{algorithm}{' ' + name if name else ''}] the kept best policy: {sel.get('env_steps')} env steps, "
-                  f"deterministic success {sel.get('success_rate', float('nan')):.2f} at its evaluation", flush=True)
+def _selected_policy(folder: str | Path, label: str, final: Optional[LoadedPolicy] = None):
+    """(LoadedPolicy, selection) of `policy_source(folder)`: the kept best policy (announced), else `final`
+    (default: loaded from the folder)."""
+    path, sel = policy_source(folder)
+    if sel["selected"] == "final":
+        return (final if final is not None else load_policy_params(path)), sel
+    print(f"[{label}] the kept best policy: {sel.get('env_steps')} env steps, deterministic success "
+          f"{sel.get('success_rate', float('nan')):.2f} at its evaluation", flush=True)
+    return load_policy_params(path), sel
 
 
 def setup(args):
