@@ -812,6 +812,9 @@ def add_common_args(ap) -> None:
                     help="override a make_env keyword of the experiments' env (repeatable; NavigationConfig or "
                          "GuidewireConfig field), e.g. --env-set action_noise_std=0.0 to evaluate in a policy's "
                          "training env; training here uses it too")
+    ap.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a TrainConfig field of the training here (repeatable; both algorithms), e.g. "
+                         "--train-set checkpoint_replay=False --train-set eval_every_chunks=4")
     ap.add_argument("--per-target", action="store_true",
                     help="one policy per target and algorithm (trained together, one vmapped program; "
                          "<run-root>/<algo>/<target>/) instead of one policy for the three targets")
@@ -926,12 +929,13 @@ def setup(args):
     preset = experiment_preset(args.quick)
     if args.block:
         preset = dataclasses.replace(preset, block=int(args.block))
-    env_set = getattr(args, "env_set", None)
-    if env_set:
-        try:
-            preset = with_env_overrides(preset, env_set)
-        except ValueError as e:
-            raise SystemExit(str(e)) from None
+    try:
+        if getattr(args, "env_set", None):
+            preset = with_env_overrides(preset, args.env_set)
+        if getattr(args, "train_set", None):
+            preset = with_train_overrides(preset, args.train_set)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
     return preset, experiment_env(preset)
 
 
@@ -944,6 +948,18 @@ def with_env_overrides(preset: ExperimentPreset, overrides) -> ExperimentPreset:
 
     kw = parse_env_overrides(overrides, exclude={"targets"})
     return dataclasses.replace(preset, env_kw=tuple({**dict(preset.env_kw), **kw}.items()))
+
+
+def with_train_overrides(preset: ExperimentPreset, overrides) -> ExperimentPreset:
+    """`preset` with TrainConfig fields from "KEY=VALUE" strings (`--train-set`), for both algorithms,
+    e.g. checkpoint_replay=False for a run that will not be resumed (its budget-end checkpoint then skips
+    the replay: ~40 s per policy on an H100). Raises ValueError on an unknown key and on `algorithm`
+    (set per algorithm by the scripts) and `total_env_steps` (--total-env-steps)."""
+    from endojax.agents.train import TrainConfig
+
+    kw = parse_overrides(overrides, field_names(TrainConfig) - {"algorithm", "total_env_steps"},
+                         flag="--train-set", what="TrainConfig")
+    return dataclasses.replace(preset, train=preset.train.replace(**kw))
 
 
 def write_json(path: Path, obj) -> None:

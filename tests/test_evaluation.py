@@ -175,6 +175,28 @@ def test_env_overrides_from_the_command_line(monkeypatch):
         E.setup(ap.parse_args(["--quick", "--no-cache", "--env-set", "targets=('lcca',)"]))
 
 
+def test_train_overrides_from_the_command_line(monkeypatch):
+    """--train-set KEY=VALUE replaces TrainConfig fields for both algorithms; an unknown key, `algorithm`
+    and `total_env_steps` (its own flag) stop the script."""
+    import argparse
+
+    ap = argparse.ArgumentParser()
+    E.add_common_args(ap)
+    monkeypatch.setattr(E, "experiment_env", lambda preset, tree=None: None)
+    base = E.experiment_preset(False).train
+    assert base.checkpoint_replay is True and base.eval_every_chunks == 2  # what the flags replace
+    preset, _ = E.setup(ap.parse_args(["--no-cache", "--train-set", "checkpoint_replay=False",
+                                       "--train-set", "eval_every_chunks=4"]))
+    for algo in ("sac", "ddpg"):
+        c = preset.train_config(algo)
+        assert (c.algorithm, c.checkpoint_replay, c.eval_every_chunks) == (algo, False, 4)
+        assert c.replace(checkpoint_replay=True, eval_every_chunks=2) == base.replace(algorithm=algo)
+    assert E.experiment_preset(False).train == base  # the shared preset is untouched
+    for bad in ("replay=False", "algorithm=ddpg", "total_env_steps=5"):
+        with pytest.raises(SystemExit, match="--train-set: unknown TrainConfig field"):
+            E.setup(ap.parse_args(["--no-cache", "--train-set", bad]))
+
+
 def test_policy_env_differences_name_what_differs(quick_experiments, capsys):
     """A loaded policy's training env (policy.json provenance: describe_env's config and wire) against the env
     it is evaluated in: the fields that differ, printed; nothing for policies that recorded no config."""

@@ -16,6 +16,8 @@
 # stops after the chunk ending at ~423 s; keep TMO + ~60 s (exports, install) under the call's 600 s.
 # PERT=1: one policy per target (--per-target: the three trained together as one vmapped program, runs/.../<algo>/<target>/).
 set -u
+# TRAINSET: --train-set flags (session 26), e.g. TRAINSET="--train-set checkpoint_replay=False" for a run that
+# will not be resumed (the budget-end checkpoints then skip the replay: C below can be small, CKPT_S=30).
 # ENVSET: --env-set flags for the experiments' env (session 24), the same for training and evaluation, e.g.
 # ENVSET="--env-set stiffness_scale_range=(1.0,1.0) --env-set friction_range=None --env-set action_noise_std=0.0 --env-set initial_insertion_extra_mm=10.0"
 PT=$([ "${PERT:-0}" = 1 ] && echo --per-target || echo)
@@ -37,9 +39,9 @@ for a in ${ALGOS:-sac ddpg}; do
   # per-algorithm time box: BUDGET_sac / BUDGET_ddpg (TMO_sac / TMO_ddpg), else BUDGET (TMO)
   B=$(eval echo \${BUDGET_$a:-${BUDGET:-450}}); T=$(eval echo \${TMO_$a:-${TMO:-540}})
   # the budget-end checkpoint with the replay takes ~18-40 s per policy (3 policies with PERT=1)
-  C=$([ -n "$PT" ] && echo 150 || echo 30)
+  C=${CKPT_S:-$([ -n "$PT" ] && echo 150 || echo 30)}
   [ "$T" -lt $((B + C)) ] && { echo "TMO_$a $T < BUDGET + $C s (the budget-end checkpoint): using $((B + C))"; T=$((B + C)); }
-  ( /usr/bin/time -v timeout $T python3 experiments/compare_anatomies.py --train-only --algo $a $PT ${ENVSET:-} --budget-s $B --total-env-steps ${STEPS:-2000000} \
+  ( /usr/bin/time -v timeout $T python3 experiments/compare_anatomies.py --train-only --algo $a $PT ${ENVSET:-} ${TRAINSET:-} --budget-s $B --total-env-steps ${STEPS:-2000000} \
       --run-root $ROOT/runs/experiments/full --out $OUT/r/train_$a > $OUT/r/train_$a.log 2>&1 ) &
   [ $PAR = 1 ] && sleep 2 || wait
 done
@@ -52,8 +54,9 @@ for a in ${ALGOS:-sac ddpg}; do
   grep -E "Elapsed|Maximum resident" $OUT/r/train_$a.log
 done
 # Export each run's latest checkpoint (finished or not) and send the policies back (small; the replay is not).
-# (always again: a resumed run's older export would otherwise be sent back)
-for a in ${ALGOS:-sac ddpg}; do
+# (always again: a resumed run's older export would otherwise be sent back). EXPORT=0 skips it (~30 s): a run
+# that finished in this call exported its final policy itself, and best_policy/ holds the end-of-call evaluation's.
+[ "${EXPORT:-1}" = 1 ] && for a in ${ALGOS:-sac ddpg}; do
   for d in $([ -n "$PT" ] && echo $a/bct $a/lcca $a/lsa || echo $a); do
     ( rm -rf $ROOT/runs/experiments/full/$d/policy; timeout 50 python3 -c "from endojax.evaluation import load_policy_params as l; l('$ROOT/runs/experiments/full/$d', export_dir='$ROOT/runs/experiments/full/$d/policy')" 2>&1 | tail -2 ) &
   done
