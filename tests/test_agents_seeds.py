@@ -73,6 +73,16 @@ def test_population_resumes_exactly_and_leaves_standard_run_folders(toy, tmp_pat
     assert (tmp_path / "full" / "curves.png").stat().st_size > 0
     records = [json.loads(line) for line in (seed_folder(tmp_path / "full", 3) / "metrics.jsonl").open()]
     assert {r["seed"] for r in records} == {3} and records[-1]["kind"] == "eval"
+    # keep_best: each seed kept the policy of its best evaluation (the only one here: the final), with
+    # its own evaluation record and env description
+    for s, p in zip(SEEDS, per_seed):
+        evals = [json.loads(line) for line in (seed_folder(tmp_path / "full", s) / "metrics.jsonl").open()
+                 if json.loads(line)["kind"] == "eval"]
+        kept = json.loads((seed_folder(tmp_path / "full", s) / "best_policy" / "best.json").read_text())
+        assert len(evals) == 1 and kept["success_rate"] == evals[0]["success_rate"] == p["trained"]["success_rate"]
+        assert p["best"]["is_final"] and p["best"]["selected_by"]["env_steps"] == steps
+        meta = json.loads((seed_folder(tmp_path / "full", s) / "best_policy" / "policy.json").read_text())
+        assert meta["provenance"]["env_steps"] == steps
 
     # a seed's folder is a standard run: its exported policy acts as the population member does
     policy = load_policy(export_policy(seed_folder(tmp_path / "full", 3), tmp_path / "policy3"))

@@ -45,10 +45,13 @@ from endojax.agents.train import (
     TrainConfig,
     Trainer,
     TrainState,
+    _BEST_KEYS,
     _chunk_record,
     build_summary,
     describe_env,
+    export_if_best,
     hardware_description,
+    kept_best_score,
     make_train,
     summarize_episodes,
     time_box_allows_next_chunk,
@@ -283,6 +286,11 @@ def train_seeds(
         state, wall_offset = restore_members(state, paths, configs, [env_info] * len(seeds))
     logs = [RunLog(None if run_dir is None else seed_folder(run_dir, s), c, env_info,
                    st.trainer.network_config, log_fn) for s, c in zip(seeds, configs)]
+    # TrainConfig.keep_best, as `train`: each seed's best evaluated policy in <seed folder>/best_policy/
+    # (a resumed run keeps the best of its earlier calls; a fresh one replaces a stale best)
+    best_dirs = ([seed_folder(run_dir, s) / "best_policy" for s in seeds]
+                 if run_dir is not None and config.keep_best else [])
+    best = [kept_best_score(d) if resume else None for d in best_dirs]
 
     def evaluate(state, random_policy=False) -> list[dict]:
         per_ep = jax.device_get(st.evaluate(state, random_policy))
@@ -291,8 +299,11 @@ def train_seeds(
     def run_eval(state, wall) -> list[dict]:
         recs = [{"kind": "eval", "seed": s, "env_steps": int(state.env_steps[i]), "wall_clock_s": wall, **e}
                 for i, (s, e) in enumerate(zip(seeds, evaluate(state)))]
-        for log, rec in zip(logs, recs):
+        for i, (log, rec) in enumerate(zip(logs, recs)):
             log(rec)
+            if best_dirs:
+                best[i] = export_if_best(best_dirs[i], best[i], unstack(state, i), rec, st.trainer,
+                                         env_info=env_info)
         return recs
 
     def save(state, wall):
@@ -343,6 +354,10 @@ def train_seeds(
         summary = build_summary(last_eval[i], rand[i], c, env_info, int(state.env_steps[i]),
                                 int(state.grad_steps[i]), wall)
         summary["seed"] = seeds[i]
+        if best_dirs and best[i] is not None:
+            rec = json.loads((best_dirs[i] / "best.json").read_text())
+            summary["best"] = {"policy_dir": str(best_dirs[i]), "is_final": rec["env_steps"] == int(state.env_steps[i]),
+                               "selected_by": {k: rec[k] for k in _BEST_KEYS if k in rec}}
         log.close(summary)
         summaries.append(summary)
     summary = {"env": env_info, "algorithm": config.algorithm, "recurrent": config.recurrent,
