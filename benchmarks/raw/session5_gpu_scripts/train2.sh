@@ -9,6 +9,9 @@
 # or one of them per call: ALGOS=sac / ALGOS=ddpg; per-algorithm boxes BUDGET_sac=300 TMO_sac=330 BUDGET_ddpg=200 TMO_ddpg=230.
 # Session 25 on an H100 (XLA_FLAGS= PERT=1 ENVSET=<the LCCA settings> ALGOS=sac, three calls: BUDGET_sac 370, 300, 250):
 # 1,441,792 env steps per target, 869 s in all (benchmarks/train_sac_per_target_nvidia-h100_session25.md).
+# Session 26 on an H100 (the same with STEPS=786432 BUDGET_sac=420 TMO_sac=470 CKPT_S=30 EXPORT=0 TRAINSET="--train-set
+# checkpoint_replay=False --train-set eval_every_chunks=3", one call of 470 s): 524,288 env steps per target; the first
+# chunk ended at 182 s, the first in-training evaluation took 86 s (compile), later ones ~20 s: budget for them.
 # Session 14 on an H100 (PERT=1 BUDGET_sac=450 TMO_sac=545 ALGOS=sac STEPS=3000000): 655,360 env steps per target
 # in 504 s (chunks of 131,072 steps, 80.7 s), then the timeout killed the budget-end checkpoints (only BCT's was
 # written: ~40 s per policy with the replay). The time box now stops before a chunk that would end past BUDGET
