@@ -76,8 +76,8 @@ def test_population_resumes_exactly_and_leaves_standard_run_folders(toy, tmp_pat
     # keep_best: each seed kept the policy of its best evaluation (the only one here: the final), with
     # its own evaluation record and env description
     for s, p in zip(SEEDS, per_seed):
-        evals = [json.loads(line) for line in (seed_folder(tmp_path / "full", s) / "metrics.jsonl").open()
-                 if json.loads(line)["kind"] == "eval"]
+        lines = (seed_folder(tmp_path / "full", s) / "metrics.jsonl").read_text().splitlines()
+        evals = [r for r in map(json.loads, lines) if r["kind"] == "eval"]
         kept = json.loads((seed_folder(tmp_path / "full", s) / "best_policy" / "best.json").read_text())
         assert len(evals) == 1 and kept["success_rate"] == evals[0]["success_rate"] == p["trained"]["success_rate"]
         assert p["best"]["is_final"] and p["best"]["selected_by"]["env_steps"] == steps
