@@ -176,6 +176,14 @@ def test_bad_target_and_short_wire_refused():
         make_env(default_arch(), targets=("nope",), **WIRE)
     with pytest.raises(ValueError, match="shorter than the longest target path"):
         make_env(default_arch(), n_body=6, n_tip=4, length_mm=60.0)
+    # The start randomisation's extra insertion starts the tip further along: it needs no more wire (it
+    # was counted, and refused compare_anatomies' held-out arches under the experiments' --env-set) ...
+    reach = float(np.max(np.asarray(default_arch().target_path_len_mm))) + 20.0  # + initial_insertion_mm
+    env = make_env(default_arch(), n_body=6, n_tip=4, length_mm=reach + 1.0, initial_insertion_extra_mm=10.0)
+    assert env.wire.length_mm == pytest.approx(reach + 1.0)
+    # ... but a start past the wire's end is refused
+    with pytest.raises(ValueError, match="is not shorter than the wire"):
+        make_env(default_arch(), n_body=6, n_tip=4, length_mm=reach + 1.0, initial_insertion_extra_mm=reach)
 
 
 def test_start_randomisation_varies_the_pose_only_when_asked(tube_env):

@@ -209,9 +209,17 @@ class NavigationEnv(Env):
         self.frame_s = self.substeps * self.wire.timestep_s  # one control step as simulated [s]
         first = vessel.index_tree(vessel_tree, 0) if self.banked else vessel_tree
         max_path = float(jnp.max(vessel_tree.target_path_len_mm))
-        if self.wire.length_mm < max_path + config.initial_insertion_mm + config.initial_insertion_extra_mm:
+        # Reach: the longest path plus the initial insertion as a margin. The start randomisation's extra
+        # insertion is not added: it starts the tip further along the path, so reaching a target needs no
+        # more wire (adding it refused the held-out arches of compare_anatomies' generalisation row).
+        if self.wire.length_mm < max_path + config.initial_insertion_mm:
             raise ValueError(f"wire length {self.wire.length_mm} mm is shorter than the longest target path "
-                             f"({max_path:.0f} mm): use a longer GuidewireConfig.length_mm")
+                             f"({max_path:.0f} mm) plus the initial insertion ({config.initial_insertion_mm} mm): "
+                             f"use a longer GuidewireConfig.length_mm")
+        if config.initial_insertion_mm + config.initial_insertion_extra_mm >= self.wire.length_mm:
+            raise ValueError(f"start insertion up to {config.initial_insertion_mm + config.initial_insertion_extra_mm}"
+                             f" mm (initial_insertion_mm + initial_insertion_extra_mm) is not shorter than the wire "
+                             f"({self.wire.length_mm} mm)")
         self.physics = physics_lib.make_physics(
             self.wire, None, first.insertion_point_mm, first.insertion_dir,
             n_tracking=config.n_tracking, tracking_spacing_mm=config.tracking_spacing_mm)
