@@ -21,9 +21,10 @@ cd gpu_src && ln -sfn $ROOT/.jax_cache .jax_cache
 nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/r/gpu.txt
 T=${TMO:-560}  # compare_anatomies with its generalisation row: more than 480 s (session 9)
 P=$RR; [ -f $RR/sac/policy/policy.json ] || [ -d $RR/sac/lcca/policy ] || P=$ROOT/runs/gpu_policies
+# (per target: <algo>/<target>/ holds policy/ (a finished run) or only best_policy/ (a kept best: session 27))
 SAC=$P/sac/policy; DDPG=$P/ddpg/policy; PT=
 # per-target policies (train2.sh PERT=1): <algo>/<target>/policy; each study takes --per-target and the algo folder
-[ -d $P/sac/lcca/policy ] && { SAC="$P/sac --per-target"; DDPG=$P/ddpg; }
+[ -d $P/sac/lcca ] && { SAC="$P/sac --per-target"; DDPG=$P/ddpg; }
 ls $P/sac $P/ddpg
 W=${WHICH:-compare ablation trajectory}  # which studies (e.g. WHICH=compare CMPARGS=--skip-generalisation TMO=330)
 # NMPCARGS: refinement overrides for all three (session 14), e.g.
