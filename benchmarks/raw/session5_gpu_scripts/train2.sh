@@ -12,6 +12,11 @@
 # Session 26 on an H100 (the same with STEPS=786432 BUDGET_sac=420 TMO_sac=470 CKPT_S=30 EXPORT=0 TRAINSET="--train-set
 # checkpoint_replay=False --train-set eval_every_chunks=3", one call of 470 s): 524,288 env steps per target; the first
 # chunk ended at 182 s, the first in-training evaluation took 86 s (compile), later ones ~20 s: budget for them.
+# Session 27 on an H200: ALGOS=ddpg STEPS=524288 BUDGET_ddpg=400 TMO_ddpg=430 CKPT_S=20 EXPORT=0 TRAINSET="--train-set
+# checkpoint_replay=False --train-set eval_every_chunks=0" (the same ENVSET): 524,288 env steps per target in 194 s. The SAC
+# command of session 26 with eval_every_chunks=2 on the H200 recorded nothing after its first in-training evaluation
+# and was killed by its 470 s TMO (not diagnosed): on an H200 evaluate with --xla_gpu_autotune_level=0 (eval3.sh).
+# The time box predicts a chunk from the last one, the first one's compile included: BUDGET >= ~2x the first chunk's end.
 # Session 14 on an H100 (PERT=1 BUDGET_sac=450 TMO_sac=545 ALGOS=sac STEPS=3000000): 655,360 env steps per target
 # in 504 s (chunks of 131,072 steps, 80.7 s), then the timeout killed the budget-end checkpoints (only BCT's was
 # written: ~40 s per policy with the replay). The time box now stops before a chunk that would end past BUDGET
