@@ -169,6 +169,8 @@ def nmpc_config_for_env(env, **overrides) -> nmpc.NMPCConfig:
 
 
 # ----------------------------------------------------------------------------- rollout
+# Per-step records of a record=True evaluator (Evaluator.run): left out of the scripts' per-episode JSON.
+TRAJECTORY_KEYS = ("tip_mm", "tip_xy", "u_rl", "u_exec")
 EPISODE_EXTRAS = ("return_accumulated", "length", "target", "anatomy", "intervention_norm_mean", "intervention_v_mm_s_mean",
                   "intervention_omega_rad_s_mean", "nmpc_d_violation_max_mm", "clearance_min_mm",
                   "near_wall_steps")
@@ -182,7 +184,9 @@ class Evaluator:
       every env metric at the episode's end (success, failure, steps, path_ratio, return,
       wall_force_mean_un, wall_force_max_un, penetration_max_mm, inserted_mm, boundary_violation),
       and EPISODE_EXTRAS; with record=True also "tip_mm" (B, max_steps + 1, 3) and "tip_xy"
-      (B, max_steps + 1, 2) (image plane) and "traj_len" (B,) = 1 + length (valid points).
+      (B, max_steps + 1, 2) (image plane) and "traj_len" (B,) = 1 + length (valid points), and per
+      step the policy's intent "u_rl" and the executed command "u_exec" (B, max_steps, 2) in mm/s,
+      rad/s (equal on unrefined lanes; valid for the first `length` steps).
     """
 
     env: Any
@@ -315,7 +319,7 @@ def _build_program(env, spec: PolicySpec, ncfg: Optional[nmpc.NMPCConfig], block
                 return jnp.where(c, new, old)
 
             st = jax.tree.map(keep, ns, st)
-            out = (st.info["tip_mm"], st.info["tip_state"][:, :2]) if record else ()
+            out = (st.info["tip_mm"], st.info["tip_state"][:, :2], a * limits, a_exec * limits) if record else ()
             return (st, lstm, warm, active & ~done, acc), out
 
         init = (st, lstm, warm, jnp.ones((B,), bool), acc)
@@ -337,6 +341,7 @@ def _build_program(env, spec: PolicySpec, ncfg: Optional[nmpc.NMPCConfig], block
             out["tip_mm"] = jnp.swapaxes(jnp.concatenate([tip0, traj[0]]), 0, 1)
             out["tip_xy"] = jnp.swapaxes(jnp.concatenate([xy0, traj[1]]), 0, 1)
             out["traj_len"] = acc["length"] + 1
+            out["u_rl"], out["u_exec"] = (jnp.swapaxes(u, 0, 1) for u in traj[2:4])
         return out
 
     return program

@@ -83,7 +83,7 @@ def main(argv=None):
         "experiment": EXPERIMENT, "mode": preset.name, "target": args.target, "episodes_per_row": n_ep,
         "seed": args.seed, "deterministic_policy": not args.sampled, "lambdas": lambdas, "rows": table,
         "normalised_scores": {k: v.tolist() for k, v in scores.items()},
-        "per_episode": {k: np.asarray(v).tolist() for k, v in res.items() if k not in ("tip_mm", "tip_xy")},
+        "per_episode": {k: np.asarray(v).tolist() for k, v in res.items() if k not in E.TRAJECTORY_KEYS},
         "policy": prov, "nmpc_config": ncfg.__dict__, "env": {"kw": dict(preset.env_kw), "targets": E.TARGETS},
         "hardware": E.hardware(), "compile_plus_first_block_s": ev.compile_s, "rollout_s": ev.run_s,
         "wall_clock_s": time.perf_counter() - t_start, "published": PUBLISHED, "command": sys.argv,

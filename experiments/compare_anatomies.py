@@ -125,7 +125,7 @@ def main(argv=None):
         "aggregate": _aggregate(per), "generalisation": None,
         "table_sampled": {t: {name: E.summarize(per[name][t]) for name in SAMPLED} for t in E.TARGETS},
         "aggregate_sampled": _aggregate_sampled(per),
-        "per_episode": {name: {t: {k: v.tolist() for k, v in per[name][t].items() if k not in ("tip_mm", "tip_xy")}
+        "per_episode": {name: {t: {k: v.tolist() for k, v in per[name][t].items() if k not in E.TRAJECTORY_KEYS}
                                for t in E.TARGETS} for name in METHODS + SAMPLED},
         "policies": prov, "nmpc_config": ncfg.__dict__, "env": {"kw": dict(preset.env_kw), "targets": E.TARGETS},
         "hardware": E.hardware(), "published": PUBLISHED, "command": sys.argv,

@@ -55,6 +55,7 @@ def test_lanes_shapes_and_bookkeeping(setup):
     b, t = lanes.size, env.config.max_steps
     assert b < ev.block  # the lanes were padded to a block, and the padding is dropped
     assert res["tip_mm"].shape == (b, t + 1, 3) and res["tip_xy"].shape == (b, t + 1, 2)
+    assert res["u_rl"].shape == (b, t, 2) and res["u_exec"].shape == (b, t, 2)
     assert all(np.shape(v)[0] == b for v in res.values())
     names = env.config.targets
     tid = {n: int(i) for n, i in zip(names, np.asarray(env.target_ids))}
@@ -74,7 +75,7 @@ def test_lanes_shapes_and_bookkeeping(setup):
 
 
 def test_lane_semantics(setup):
-    _, _, _, _, _, res, _ = setup
+    env, _, _, _, _, res, _ = setup
     tip = res["tip_mm"]
     np.testing.assert_array_equal(tip[:7, 0], np.broadcast_to(tip[0, 0], (7, 3)))  # one reset key: one start
     np.testing.assert_array_equal(tip[0], tip[1])  # deterministic: identical
@@ -86,6 +87,17 @@ def test_lane_semantics(setup):
     # ... differently at lambda 0.1 and 1 (compared on the intervention: an episode may end in a
     # simulation failure on its first step and then never move)
     assert res["intervention_norm_mean"][5] != res["intervention_norm_mean"][6]
+    # The per-step intent and executed command: equal where unrefined; where refined, their mean difference over
+    # the episode's steps is the reported intervention, and both stay within the actuator limits.
+    unrefined = [i for i in range(len(tip)) if i not in (5, 6)]
+    np.testing.assert_array_equal(res["u_exec"][unrefined], res["u_rl"][unrefined])
+    limits = np.asarray(env.action_limits)
+    for i in (5, 6):
+        n = int(res["length"][i])
+        dv = np.abs(res["u_exec"][i, :n] - res["u_rl"][i, :n]).mean(0)
+        np.testing.assert_allclose(dv, [res["intervention_v_mm_s_mean"][i], res["intervention_omega_rad_s_mean"][i]],
+                                   rtol=1e-4, atol=1e-4)
+    assert np.all(np.abs(res["u_rl"]) <= limits * (1 + 1e-6)) and np.all(np.abs(res["u_exec"]) <= limits * (1 + 1e-6))
 
 
 def test_rollout_matches_step_by_step_reference(setup):
@@ -96,10 +108,11 @@ def test_rollout_matches_step_by_step_reference(setup):
     act = jax.jit(lambda c, o: networks.embed_step(params["embedder"], c, o[None], jnp.zeros((1,))))
     st = jax.jit(env.reset)(jnp.asarray(lanes.reset_key[0]))
     carry = networks.initial_carry((1,))
-    tips, ret = [np.asarray(st.info["tip_mm"])], 0.0
+    tips, intents, ret = [np.asarray(st.info["tip_mm"])], [], 0.0
     for _ in range(env.config.max_steps):
         carry, z = act(carry, st.obs)
         a = networks.deterministic_action(params["policy"], z)[0]
+        intents.append(np.asarray(a) * np.asarray(env.action_limits))
         st = step(st, a)
         tips.append(np.asarray(st.info["tip_mm"]))
         ret += float(st.reward)
@@ -108,6 +121,7 @@ def test_rollout_matches_step_by_step_reference(setup):
     n = len(tips)
     assert res["traj_len"][0] == n
     np.testing.assert_allclose(res["tip_mm"][0, :n], np.stack(tips), atol=1e-3)
+    np.testing.assert_allclose(res["u_rl"][0, :n - 1], np.stack(intents), rtol=1e-5, atol=1e-4)
     assert res["return"][0] == pytest.approx(ret, abs=1e-4)
     assert res["path_ratio"][0] == pytest.approx(float(st.metrics["path_ratio"]), abs=1e-5)
 
