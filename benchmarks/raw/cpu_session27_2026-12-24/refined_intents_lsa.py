@@ -1,7 +1,7 @@
 """Session 27 (CPU): the per-step intent and executed command (Evaluator record=True: "u_rl", "u_exec") of session
 26's kept best LSA policy on compare_anatomies' first LSA episode, deterministic and sampled, each unrefined and
 refined at lambda 0.1, in the run's env (ENVSET): why the NMPC changes the deterministic intents so much more.
-Run: python refined_intents_lsa.py POLICY_FOLDER OUT_JSON
+Run: python refined_intents_lsa.py POLICY_FOLDER OUT_JSON [NMPC_OVERRIDE ...]   (e.g. v_ref_mm_s=5.0, as --nmpc)
 """
 import json
 import sys
@@ -19,9 +19,10 @@ keys = E.keys_for_target(env, "lsa", 1, 0)
 lam = preset.lambda_selected
 rows = [("SAC", False, False), ("Ours", False, True), ("SAC sampled", True, False), ("Ours sampled", True, True)]
 lanes = E.concat_lanes(*(E.make_lanes(keys, stochastic=s, refine_on=r, lambda_mpc=lam if r else 0.0) for _, s, r in rows))
-ev = E.make_evaluator(env, pol.spec, E.experiment_nmpc_config(env, preset), block=lanes.size, record=True)
+ncfg = E.experiment_nmpc_config(env, preset, sys.argv[3:])
+ev = E.make_evaluator(env, pol.spec, ncfg, block=lanes.size, record=True)
 r = ev.run(pol.params, lanes)
-out = {"hardware": E.hardware(), "lambda_mpc": lam, "lanes": {}}
+out = {"hardware": E.hardware(), "lambda_mpc": lam, "nmpc_overrides": sys.argv[3:], "lanes": {}}
 for i, (name, *_f) in enumerate(rows):
     n = int(r["length"][i])
     out["lanes"][name] = {"success": bool(r["success"][i]), "steps": n, "u_rl": r["u_rl"][i, :n].round(2).tolist(),
