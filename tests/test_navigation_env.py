@@ -11,7 +11,7 @@ import pytest
 
 from endojax.anatomy.arch import default_arch
 from endojax.anatomy.vessel import Branch, Target, VesselTree
-from endojax.env.navigation import NavigationEnv, make_env
+from endojax.env.navigation import NavigationConfig, NavigationEnv, make_env
 
 WIRE = dict(n_body=6, n_tip=4, length_mm=250.0)
 # The tube env is the one tests/test_image_obs.py wraps (same tree, wire and limits), so its reset compiles once.
@@ -178,7 +178,7 @@ def test_bad_target_and_short_wire_refused():
         make_env(default_arch(), n_body=6, n_tip=4, length_mm=60.0)
     # The start randomisation's extra insertion starts the tip further along: it needs no more wire (it
     # was counted, and refused compare_anatomies' held-out arches under the experiments' --env-set) ...
-    reach = float(np.max(np.asarray(default_arch().target_path_len_mm))) + 20.0  # + initial_insertion_mm
+    reach = float(np.max(np.asarray(default_arch().target_path_len_mm))) + NavigationConfig().initial_insertion_mm
     env = make_env(default_arch(), n_body=6, n_tip=4, length_mm=reach + 1.0, initial_insertion_extra_mm=10.0)
     assert env.wire.length_mm == pytest.approx(reach + 1.0)
     # ... but a start past the wire's end is refused

@@ -216,10 +216,10 @@ class NavigationEnv(Env):
             raise ValueError(f"wire length {self.wire.length_mm} mm is shorter than the longest target path "
                              f"({max_path:.0f} mm) plus the initial insertion ({config.initial_insertion_mm} mm): "
                              f"use a longer GuidewireConfig.length_mm")
-        if config.initial_insertion_mm + config.initial_insertion_extra_mm >= self.wire.length_mm:
-            raise ValueError(f"start insertion up to {config.initial_insertion_mm + config.initial_insertion_extra_mm}"
-                             f" mm (initial_insertion_mm + initial_insertion_extra_mm) is not shorter than the wire "
-                             f"({self.wire.length_mm} mm)")
+        start_max_mm = config.initial_insertion_mm + config.initial_insertion_extra_mm
+        if start_max_mm >= self.wire.length_mm:
+            raise ValueError(f"start insertion up to {start_max_mm} mm (initial_insertion_mm + "
+                             f"initial_insertion_extra_mm) is not shorter than the wire ({self.wire.length_mm} mm)")
         self.physics = physics_lib.make_physics(
             self.wire, None, first.insertion_point_mm, first.insertion_dir,
             n_tracking=config.n_tracking, tracking_spacing_mm=config.tracking_spacing_mm)
