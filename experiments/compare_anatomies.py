@@ -28,6 +28,7 @@ never used in training (types I, II, IV), episodes spread over the three targets
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 
@@ -55,6 +56,7 @@ METHODS = ("SAC", "DDPG", "Ours")
 # the paper's 50 episodes "with identical initialization conditions" have a spread of steps, which a
 # deterministic policy in a deterministic simulator would not give. (DDPG's actor is deterministic.)
 SAMPLED = ("SAC sampled", "Ours sampled")
+MAIN_ONLY = "main table only (generalisation running)"
 
 
 def main(argv=None):
@@ -116,20 +118,29 @@ def main(argv=None):
                     per[name][t] = {k: np.asarray(v)[sl] for k, v in r.items()}
         return per
 
-    per = evaluate(env, keys)
-    table = {t: {name: E.summarize(per[name][t]) for name in METHODS} for t in E.TARGETS}
-    result = {
-        "experiment": EXPERIMENT, "mode": preset.name, "episodes_per_target": n_ep, "seed": args.seed,
-        "lambda_mpc": lam, "deterministic_policies": True, "targets": E.TARGETS, "policy_per_target": per_target,
-        "table": table,
-        "aggregate": _aggregate(per), "generalisation": None,
-        "table_sampled": {t: {name: E.summarize(per[name][t]) for name in SAMPLED} for t in E.TARGETS},
-        "aggregate_sampled": _aggregate_sampled(per),
-        "per_episode": {name: {t: {k: v.tolist() for k, v in per[name][t].items() if k not in E.TRAJECTORY_KEYS}
-                               for t in E.TARGETS} for name in METHODS + SAMPLED},
-        "policies": prov, "nmpc_config": ncfg.__dict__, "env": {"kw": dict(preset.env_kw), "targets": E.TARGETS},
-        "hardware": E.hardware(), "published": PUBLISHED, "command": sys.argv,
-    }
+    run_key = {"mode": preset.name, "episodes_per_target": n_ep, "seed": args.seed, "lambda_mpc": lam,
+               "policy_per_target": per_target, "policies": prov, "nmpc_config": ncfg.__dict__,
+               "env": {"kw": dict(preset.env_kw), "targets": E.TARGETS}}
+    result = None if args.skip_generalisation else _interrupted_main_table(out / "results.json", run_key)
+    if result is not None:
+        # Resume: the main table of an interrupted run with the same policies and settings is kept, so a
+        # command cut off during the generalisation row does not pay for the main table again.
+        print(f"main table reused from {out / 'results.json'} (an interrupted run with the same settings)")
+        result["main_table_run"] = {k: result[k] for k in ("hardware", "compile_plus_first_block_s", "rollout_s",
+                                                           "wall_clock_s", "command")}
+    else:
+        per = evaluate(env, keys)
+        result = {
+            "experiment": EXPERIMENT, "deterministic_policies": True, "targets": E.TARGETS, **run_key,
+            "table": {t: {name: E.summarize(per[name][t]) for name in METHODS} for t in E.TARGETS},
+            "aggregate": _aggregate(per), "generalisation": None,
+            "table_sampled": {t: {name: E.summarize(per[name][t]) for name in SAMPLED} for t in E.TARGETS},
+            "aggregate_sampled": _aggregate_sampled(per),
+            "per_episode": {name: {t: {k: v.tolist() for k, v in per[name][t].items() if k not in E.TRAJECTORY_KEYS}
+                                   for t in E.TARGETS} for name in METHODS + SAMPLED},
+            "published": PUBLISHED,
+        }
+    result.update(hardware=E.hardware(), command=sys.argv)
 
     def write(status: str):
         result.update(status=status, compile_plus_first_block_s=[e.compile_s for e in evaluators],
@@ -138,8 +149,8 @@ def main(argv=None):
         (out / "results.md").write_text(_markdown(result))
 
     # The main table is written before the generalisation row, so an interrupted run keeps it.
-    write("complete" if args.skip_generalisation else "main table only (generalisation running)")
-    _figure(out / "comparison.png", table)
+    write("complete" if args.skip_generalisation else MAIN_ONLY)
+    _figure(out / "comparison.png", result["table"])
     if not args.skip_generalisation:
         bank, configs = E.held_out_bank(preset)
         env_bank = E.experiment_env(preset, bank)
@@ -152,6 +163,22 @@ def main(argv=None):
         write("complete")
     print(f"results in {out}")
     return result
+
+
+def _interrupted_main_table(path, run_key: dict) -> dict | None:
+    """The results of an earlier run at `path` cut off during its generalisation row, if its settings
+    (policies, NMPC, env, episodes, seed, lambda) equal `run_key`; else None."""
+    if not path.exists():
+        return None
+    try:
+        old = json.loads(path.read_text())
+    except ValueError:
+        return None
+    if old.get("status") != MAIN_ONLY:
+        return None
+    same = all(json.dumps(E.to_jsonable(v), sort_keys=True) == json.dumps(old.get(k), sort_keys=True)
+               for k, v in run_key.items())
+    return old if same else None
 
 
 def _pooled(per: dict, names) -> tuple[dict, dict]:
@@ -257,6 +284,10 @@ def _markdown(r: dict) -> str:
              f"({hw['cpu']}, {hw['cpu_count']} cores), jax {hw['jax']}; wall clock {r['wall_clock_s']:.0f} s. "
              f"Policies ({'one per target' if r.get('policy_per_target') else 'one for the three targets'}): "
              f"SAC `{r['policies']['sac']['source']}`, DDPG `{r['policies']['ddpg']['source']}`.", ""]
+    if r.get("main_table_run"):
+        m = r["main_table_run"]
+        lines += [f"The main table comes from an earlier run cut off during its generalisation row "
+                  f"({m['hardware']['device']}, wall clock {m['wall_clock_s']:.0f} s); this run added the generalisation row.", ""]
     if r["status"] != "complete":
         lines += [f"**Status: {r['status']}.**", ""]
     lines += table_lines(r["table"]) + ["", "Aggregated:", ""] + agg_lines(r["aggregate"])

@@ -119,6 +119,26 @@ def test_compare_anatomies_quick(compare_out):
     assert "Welch" in (compare_out / "results.md").read_text()
 
 
+def test_compare_anatomies_resumes_only_a_matching_interrupted_main_table(compare_out, tmp_path, experiment_script):
+    """A results.json cut off during the generalisation row is reused only when every setting matches."""
+    ca = experiment_script("compare_anatomies")
+    r = json.loads((compare_out / "results.json").read_text())
+    keys = ("mode", "episodes_per_target", "seed", "lambda_mpc", "policy_per_target", "policies", "nmpc_config", "env")
+    run_key = {k: r[k] for k in keys}
+    path = tmp_path / "results.json"
+    path.write_text(json.dumps(r))
+    assert ca._interrupted_main_table(path, run_key) is None  # complete: nothing to resume
+    path.write_text(json.dumps({**r, "status": ca.MAIN_ONLY}))
+    kept = ca._interrupted_main_table(path, run_key)
+    assert kept is not None and kept["table"] == r["table"]
+    other_nmpc = {**run_key, "nmpc_config": {**run_key["nmpc_config"], "v_ref_mm_s": 5.0 + run_key["nmpc_config"]["v_ref_mm_s"]}}
+    assert ca._interrupted_main_table(path, other_nmpc) is None
+    assert ca._interrupted_main_table(path, {**run_key, "seed": r["seed"] + 1}) is None
+    path.write_text("{not json")
+    assert ca._interrupted_main_table(path, run_key) is None
+    assert ca._interrupted_main_table(tmp_path / "missing.json", run_key) is None
+
+
 def test_compare_anatomies_per_target_policies_evaluate_each_on_its_own_target(run_root, compare_out, tmp_path,
                                                                               experiment_script):
     """--per-target evaluates target t with the policy in <checkpoint>/<t>: given the shared policy in
