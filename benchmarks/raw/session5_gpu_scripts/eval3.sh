@@ -30,11 +30,17 @@ W=${WHICH:-compare ablation trajectory}  # which studies (e.g. WHICH=compare CMP
 # NMPCARGS: refinement overrides for all three (session 14), e.g.
 # NMPCARGS="--nmpc tip_heading=lumen --nmpc horizon=5 --nmpc v_ref_mm_s=35.0" (docs/experiments.md, "The lumen heading")
 N=${NMPCARGS:-}
+# TARGETARGS: for the ablation and the trajectory study (default target LCCA), e.g. TARGETARGS="--target lsa" with
+# per-target policies of which only the LSA one arrives (session 28 ran both on the LCCA by mistake: 0/50 everywhere).
+# The wheels (18 MB) and both algorithms' per-target policies (60 MB) exceed the 64 MiB a call carries: session 28
+# carried .whl + runs/gpu_policies/sac in one short call (copying sac to /tmp/pol), then runs/gpu_policies/ddpg in
+# the next on the same warm machine (30 s idle release), linking runs/gpu_policies/sac to /tmp/pol/sac if gone.
+TA=${TARGETARGS:-}
 [[ $W == *compare* ]] && ( /usr/bin/time -v timeout $T python3 experiments/compare_anatomies.py --checkpoint $SAC --checkpoint-ddpg $DDPG ${CMPARGS:-} $N ${ENVSET:-} --out $OUT/r/compare_anatomies > $OUT/r/compare.log 2>&1 ) &
 # The sampled ablation runs the deterministic one's program again: from the compilation cache.
-[[ $W == *ablation* ]] && ( /usr/bin/time -v timeout $T python3 experiments/ablation_lambda.py --checkpoint $SAC $N ${ENVSET:-} --out $OUT/r/ablation_lambda > $OUT/r/ablation.log 2>&1;
-  timeout 120 python3 experiments/ablation_lambda.py --checkpoint $SAC --sampled $N ${ENVSET:-} --out $OUT/r/ablation_lambda_sampled >> $OUT/r/ablation.log 2>&1 ) &
-[[ $W == *trajectory* ]] && ( /usr/bin/time -v timeout $T python3 experiments/trajectory_consistency.py --checkpoint $SAC $N ${ENVSET:-} --out $OUT/r/trajectory_consistency > $OUT/r/trajectory.log 2>&1 ) &
+[[ $W == *ablation* ]] && ( /usr/bin/time -v timeout $T python3 experiments/ablation_lambda.py --checkpoint $SAC $TA $N ${ENVSET:-} --out $OUT/r/ablation_lambda > $OUT/r/ablation.log 2>&1;
+  timeout 120 python3 experiments/ablation_lambda.py --checkpoint $SAC --sampled $TA $N ${ENVSET:-} --out $OUT/r/ablation_lambda_sampled >> $OUT/r/ablation.log 2>&1 ) &
+[[ $W == *trajectory* ]] && ( /usr/bin/time -v timeout $T python3 experiments/trajectory_consistency.py --checkpoint $SAC $TA $N ${ENVSET:-} --out $OUT/r/trajectory_consistency > $OUT/r/trajectory.log 2>&1 ) &
 wait
 for f in $W; do echo "== $f"; grep -v "^\s*$" $OUT/r/$f.log | grep -vE "^\s+(Page|Volunt|Invol|Swaps|File sys|Socket|Signals|Average|Exit|Minor|Major|Percent|System time|User time|Command)" | tail -25 | cut -c1-300; done
 cat $OUT/r/gpu.txt
