@@ -452,6 +452,33 @@ def test_lumen_heading_stops_the_tube_braking_a_j_tip():
     assert d.max() <= NEAR_WALL.d_max_mm * (1 + 1e-3) and float(info_lumen.plan_xy[-1, 0]) > 40.0
 
 
+def test_intent_reference_speed_lets_a_stop_stand():
+    """A tip at rest on the axis whose intent stops to turn the J (v = 0), lambda 0.5: the fixed reference
+    (35 mm/s along the path) pulls the wire forward, the intent-speed reference (v_ref_mode="intent") keeps the
+    stop; with a 20 mm/s intent both insert."""
+    path = jnp.stack([jnp.linspace(0.0, 120.0, 41), jnp.zeros(41)], -1)
+    x0 = jnp.asarray([20.0, 0.0, 0.0, 0.0, 0.0])
+    base = dataclasses.replace(NEAR_WALL, horizon=5, v_ref_mm_s=35.0, tip_heading="lumen")
+
+    def runner(cfg):
+        w = nmpc.cost_weights(cfg, jnp.float64)._replace(lambda_mpc=jnp.float64(0.5))
+
+        @jax.jit
+        def run(u_rl):
+            act = refine(lambda obs, c: (u_rl, c), cfg, w)
+            return act(jnp.zeros(1), init_carry((), cfg, (), jnp.float64), x0, path)[0]
+
+        return run
+
+    fixed, intent = runner(base), runner(dataclasses.replace(base, v_ref_mode="intent"))
+    stop, push = jnp.asarray([0.0, 0.8]), jnp.asarray([20.0, 0.0])
+    assert float(fixed(stop)[0]) > 5.0  # pulled forward
+    assert abs(float(intent(stop)[0])) < 0.5
+    assert float(intent(push)[0]) > 15.0 and float(fixed(push)[0]) > 15.0
+    with pytest.raises(ValueError, match="v_ref_mode"):
+        dataclasses.replace(base, v_ref_mode="adaptive")
+
+
 def test_heading_gain_minus_one_solves_the_mirror_image():
     """With g = -1 rotation turns the heading the other way, so the problem mirrored about the (straight)
     centreline is solved by the same controls: checks that g reaches the rollout, the Gauss-Newton model,

@@ -95,6 +95,10 @@ class NMPCConfig:
     d_max_mm: float = 2.0
     d_backoff: float = 2e-3  # the solver aims at d_C <= (1 - d_backoff) d_max (AL ends slightly outside)
     v_ref_mm_s: float = 15.0  # speed of the reference along the centreline
+    # How fast `refine`'s reference advances: "fixed" (always v_ref_mm_s: the method) or "intent" (at the
+    # intent's insertion speed clipped to [0, v_ref_mm_s], so a policy that stops, e.g. to turn the J at an
+    # ostium, is not pulled forward by the reference; docs/experiments.md, sessions 27-28).
+    v_ref_mode: str = "fixed"
     lambda_mpc: float = 0.1
     q_position_per_mm2: float = 0.04
     q_velocity_s2_per_mm2: float = 1.0 / 35.0**2
@@ -159,6 +163,8 @@ class NMPCConfig:
         for f in ("kappa_max_rad_mm", "eps_mm_s", "v_ref_mm_s"):
             if not getattr(self, f) >= 0:
                 bad(f, getattr(self, f), "need a value >= 0")
+        if self.v_ref_mode not in ("fixed", "intent"):
+            bad("v_ref_mode", self.v_ref_mode, 'need "fixed" or "intent"')
         if not 0.0 <= self.d_backoff < 0.5:
             bad("d_backoff", self.d_backoff, "need a fraction in [0, 0.5)")
         if not self.d_max_mm > 0:

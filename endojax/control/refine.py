@@ -102,7 +102,10 @@ def refine(
     def solve_one(x0, u_rl, path, warm, gain):
         if config.tip_heading == "lumen":
             x0 = kinematic.lumen_aligned_state(x0, path)
-        x_ref = kinematic.reference_trajectory(x0, path, h, config.dt_s, config.v_ref_mm_s)
+        v_ref = config.v_ref_mm_s
+        if config.v_ref_mode == "intent":
+            v_ref = jnp.clip(u_rl[0], 0.0, config.v_ref_mm_s)
+        x_ref = kinematic.reference_trajectory(x0, path, h, config.dt_s, v_ref)
         return nmpc.solve(config, x0, u_rl, x_ref, path, warm, weights, gain)
 
     def act_refined(obs, carry: RefineCarry, tip_state: jax.Array, path_xy: jax.Array, heading_gain=1.0):
