@@ -150,7 +150,8 @@ def test_random_actions_keep_outputs_finite_and_failures_rarer_than_measured(arc
         deepest = max(deepest, float(state.metrics["penetration_max_mm"].max()))
         finite &= bool(jnp.all(jnp.isfinite(state.obs)) & jnp.all(jnp.isfinite(state.reward)))
         finite &= all(bool(jnp.all(jnp.isfinite(v))) for v in state.metrics.values())
-        state = select(state.done.astype(bool), reset(jax.random.split(kr, batch)), state)
+        if bool(jnp.any(state.done)):  # (a reset is several physics steps: only when an episode ended)
+            state = select(state.done.astype(bool), reset(jax.random.split(kr, batch)), state)
     assert finite and nonfinite == 0
     assert failures / (batch * steps) < 0.003, failures
     # the penetration metric only counts steps that did not fail: never past the failure threshold
