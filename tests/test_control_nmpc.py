@@ -458,7 +458,7 @@ def test_intent_reference_speed_lets_a_stop_stand():
     stop; with a 20 mm/s intent both insert."""
     path = jnp.stack([jnp.linspace(0.0, 120.0, 41), jnp.zeros(41)], -1)
     x0 = jnp.asarray([20.0, 0.0, 0.0, 0.0, 0.0])
-    base = dataclasses.replace(NEAR_WALL, horizon=5, v_ref_mm_s=35.0, tip_heading="lumen")
+    base = nmpc.NMPCConfig.fast(horizon=5, d_max_mm=12.0, v_min_mm_s=0.0, v_ref_mm_s=35.0, tip_heading="lumen")
 
     def runner(cfg):
         w = nmpc.cost_weights(cfg, jnp.float64)._replace(lambda_mpc=jnp.float64(0.5))
