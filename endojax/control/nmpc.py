@@ -662,12 +662,23 @@ def _segment_table(px, py, seg: kinematic.Segments):
     return d2, dx, dy
 
 
+# Paths of up to this many segments get the unrolled minimum below; longer ones the (..., M - 1) table.
+# Session 28, 2-core AMD EPYC, the env's 128-point paths (the experiments' refine, 16 lanes): unrolled 16.0 s
+# trace + 13.9 s compile, 30.4 ms a call; table 6.1 s + 5.4 s, 36.6 ms (the same u0). Below 32 segments
+# (bench_nmpc's paths, the tests') the unrolled form is kept.
+_UNROLL_SEGMENTS_MAX = 32
+
+
 def _min_sq_distance(px, py, seg: kinematic.Segments):
-    """d_C^2 (...,) of points (...,): a running minimum over the segments, unrolled.
+    """d_C^2 (...,) of points (...,): a running minimum over the segments, unrolled for short paths.
 
     One fused loop kernel of the output's size: a (..., M - 1) table, then a reduction, is a large
     array that XLA:CPU splits over threads (slow on a busy machine) and reduces in a separate kernel.
+    But the unrolled form's program grows with M (about 100 operations a segment, at every call site),
+    so long paths take the table (``_UNROLL_SEGMENTS_MAX``).
     """
+    if seg.ax.shape[0] > _UNROLL_SEGMENTS_MAX:
+        return jnp.min(_segment_table(px, py, seg)[0], axis=-1)
     best = None
     for j in range(seg.ax.shape[0]):
         apx = px - seg.ax[j]
