@@ -652,7 +652,8 @@ def _rollout_many(k: _Consts, x0, v, w, gain):
 
 
 def _segment_table(px, py, seg: kinematic.Segments):
-    """Distances from points (...,) to all segments: (d2 min (...), dx, dy to the nearest point (...))."""
+    """Squared distances d2 and offsets dx, dy from points (...,) to the nearest point of every segment, each
+    (..., M - 1) in mm^2 and mm."""
     apx = px[..., None] - seg.ax
     apy = py[..., None] - seg.ay
     t = jnp.clip((apx * seg.ex + apy * seg.ey) * seg.inv_len2, 0.0, 1.0)
