@@ -755,7 +755,14 @@ def _presets() -> dict:
         # against 2 failures and 0.13-0.28; rollout 1.7x faster, compile 55 s against 75 s
         # (benchmarks/raw/gpu_h200_session9_2026-12-13/cpu_refined_fast_vs_accurate.txt). That first run used
         # the accurate default and the unscaled state weights.
-        lambda_selected=0.1, nmpc_kw=_experiment_nmpc_kw(**nmpc.FAST_SETTINGS), held_out_arches=16,
+        # The reference follows the intent's speed (v_ref_mode "intent", at most 35 mm/s) and ours refines at
+        # lambda 0.7 (the method's 0.1 was its best). Chosen on the LSA ablation of seed 0 (session 29, H200,
+        # per-target policies, 50 episodes a row: 100% at 0.6-0.8 with 14-20% fewer steps, a dip to 32-84% at
+        # 0.3-0.5), then tested on seed 1's comparison episodes: ours 50/50 in 32.8 steps against SAC's 41.1
+        # (p 3.5e-45). At lambda 0.1 ours took 7% more steps; with the fixed 35 mm/s reference it arrived 2/50
+        # (session 27). benchmarks/experiments_full_nvidia-h200_2026-12-24_intent/, docs/experiments.md.
+        lambda_selected=0.7, nmpc_kw=_experiment_nmpc_kw(**nmpc.FAST_SETTINGS, v_ref_mode="intent"),
+        held_out_arches=16,
         trainer_eval=False,
         budget_s=400.0,
     )
@@ -839,7 +846,8 @@ def policy_env_differences(pol: LoadedPolicy, env, label: str = "policy") -> dic
     return diff
 
 
-def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoint: Optional[str] = None):
+def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoint: Optional[str] = None,
+                   targets: Optional[tuple] = None):
     """(LoadedPolicy or None if its training is unfinished, provenance dict).
 
     With `checkpoint` the policy is loaded; otherwise <run-root>/<algorithm> is trained or resumed
@@ -848,12 +856,17 @@ def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoi
     "selected" says which, and printed).
     With --per-target: ({target: LoadedPolicy} or None, provenance), one policy per target from
     <run-root>/<algorithm>/<target>/ (trained together by `train_targets_with_budget`); a
-    `checkpoint` is then a folder holding one policy (or run) folder per target.
+    `checkpoint` is then a folder holding one policy (or run) folder per target, of which only `targets`
+    (default: all of TARGETS) are loaded: a study of one target needs only that target's folder.
     """
     per_target = bool(getattr(args, "per_target", False))
     if checkpoint:
         if per_target:
-            chosen = {t: _selected_policy(Path(checkpoint) / t, f"{algorithm} {t}") for t in TARGETS}
+            wanted = TARGETS if targets is None else tuple(targets)
+            unknown = [t for t in wanted if t not in TARGETS]
+            if unknown:
+                raise ValueError(f"provide_policy: unknown targets {unknown}; the experiments' targets are {TARGETS}")
+            chosen = {t: _selected_policy(Path(checkpoint) / t, f"{algorithm} {t}") for t in wanted}
             pols = {t: p for t, (p, _) in chosen.items()}
             specs = {t: p.spec for t, p in pols.items()}
             if len(set(specs.values())) > 1:  # (one compiled rollout program serves all targets)

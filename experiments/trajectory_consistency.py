@@ -53,7 +53,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
     preset, env = E.setup(args)
-    pol, prov = E.provide_policy("sac", args, preset, env, args.checkpoint)
+    pol, prov = E.provide_policy("sac", args, preset, env, args.checkpoint, targets=(args.target,))
     if pol is None or args.train_only:
         print("training not finished: run the same command again to resume" if pol is None else "trained")
         E.write_training_status(args, prov)

@@ -257,6 +257,12 @@ def test_nmpc_overrides_from_the_command_line():
         E.experiment_nmpc_config(FakeEnv(), preset, ["horizn=5"])
     with pytest.raises(ValueError, match="tip_heading"):
         E.experiment_nmpc_config(FakeEnv(), preset, ["tip_heading=knee"])
+    # The full preset's reference follows the intent's speed (session 29's selection); the quick one keeps
+    # the fixed reference, and either can be switched from the command line.
+    full = E.experiment_preset(False)
+    assert E.experiment_nmpc_config(FakeEnv(), full).v_ref_mode == "intent" and base.v_ref_mode == "fixed"
+    assert E.experiment_nmpc_config(FakeEnv(), full, ["v_ref_mode=fixed"]).v_ref_mode == "fixed"
+    assert full.lambda_selected in full.lambdas  # "ours" is one of the ablation's rows
 
 
 def test_experiments_state_weight_scale_spreads_the_refinement_authority():

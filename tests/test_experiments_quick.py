@@ -178,6 +178,24 @@ def test_per_target_checkpoints_of_different_networks_are_refused(run_root, tmp_
         E.provide_policy("sac", args, E.experiment_preset(True), None, str(folder))
 
 
+def test_a_one_target_study_loads_only_that_targets_policy(run_root, tmp_path, quick_experiments):
+    """`targets=` (the ablation's and the trajectory study's --target) reads only those folders, so a device
+    call need not carry the other targets' policies; all targets are still required by default."""
+    import argparse
+
+    folder = tmp_path / "only_lsa"
+    (folder / "lsa").mkdir(parents=True)
+    (folder / "lsa" / "policy").symlink_to(run_root / "sac" / "policy")
+    args = argparse.Namespace(per_target=True)
+    pols, prov = E.provide_policy("sac", args, E.experiment_preset(True), quick_experiments.env, str(folder),
+                                  targets=("lsa",))
+    assert set(pols) == {"lsa"} and set(prov["policy_folder"]) == {"lsa"}
+    with pytest.raises(FileNotFoundError, match="bct"):
+        E.provide_policy("sac", args, E.experiment_preset(True), quick_experiments.env, str(folder))
+    with pytest.raises(ValueError, match="unknown targets"):
+        E.provide_policy("sac", args, E.experiment_preset(True), quick_experiments.env, str(folder), targets=("rca",))
+
+
 def test_a_kept_best_policy_is_the_one_evaluated(run_root, tmp_path, quick_experiments):
     """A run folder with `best_policy/` (TrainConfig.keep_best: its best deterministic evaluation) is evaluated
     with that policy, a folder without one with its final policy, and the provenance says which."""
