@@ -6,11 +6,14 @@ in test_contact.py and test_physics.py, or one evaluation rollout in several exp
 would compile it again. A compilation cache local to this session removes those repeats and
 nothing else: it starts empty, so nothing is reused from earlier runs, and it is deleted at the
 end. Subprocesses get the same folder (tests/test_agents_sharding.py). Under pytest-xdist (the
-suite runs in two workers: pyproject.toml) each worker has its own cache.
+suite runs in two workers: pyproject.toml) the workers share it: the controller makes the folder
+before it starts them and passes it on in the environment (_SESSION_CACHE_ENV), so a program one
+worker compiled is not compiled again by the other.
 """
 
 import copy
 import importlib.util
+import os
 import shutil
 import sys
 import tempfile
@@ -19,7 +22,8 @@ from pathlib import Path
 import jax
 import pytest
 
-_SESSION_CACHE = None
+_SESSION_CACHE = None  # the folder this process made (and deletes); a worker's shared folder is not its own
+_SESSION_CACHE_ENV = "ENDOJAX_TEST_SESSION_JAX_CACHE"
 
 
 @pytest.fixture(scope="session")
@@ -54,8 +58,11 @@ def train_bank(experiment_script):
 def pytest_configure(config):
     global _SESSION_CACHE
     if jax.config.jax_compilation_cache_dir is None and _SESSION_CACHE is None:
-        _SESSION_CACHE = tempfile.mkdtemp(prefix="endojax-session-jax-cache-")
-        jax.config.update("jax_compilation_cache_dir", _SESSION_CACHE)
+        folder = os.environ.get(_SESSION_CACHE_ENV)  # set: an xdist worker of a session that made it
+        if not folder or not os.path.isdir(folder):
+            folder = _SESSION_CACHE = tempfile.mkdtemp(prefix="endojax-session-jax-cache-")
+            os.environ[_SESSION_CACHE_ENV] = folder  # (inherited by the workers xdist starts after this)
+        jax.config.update("jax_compilation_cache_dir", folder)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
@@ -64,6 +71,7 @@ def pytest_unconfigure(config):
     if _SESSION_CACHE is not None:
         jax.config.update("jax_compilation_cache_dir", None)
         shutil.rmtree(_SESSION_CACHE, ignore_errors=True)
+        os.environ.pop(_SESSION_CACHE_ENV, None)
         _SESSION_CACHE = None
 
 
