@@ -12,8 +12,8 @@ episode from brachiocephalic (BCT), left common carotid (LCCA) and left subclavi
 target's image position is in the observation. With --per-target instead one policy per target and
 algorithm, the three trained together as one vmapped program (`evaluation.train_targets_with_budget`;
 <run-root>/<algo>/<target>/), each evaluated on its own target. (The paper does not say which it did.)
-"Ours" is the SAC policy refined by the NMPC at lambda = 0.1, the decoupled design: the policy
-is not retrained with the refinement.
+"Ours" is the SAC policy refined by the NMPC at the preset's lambda (quick 0.1, the method's; full 0.7,
+session 29's LSA ablation), the decoupled design: the policy is not retrained with the refinement.
 
 Evaluation: per target, the same episodes (reset keys) for every method, deterministic policies,
 50 episodes (quick: 3). Table as in the paper: success k/n, steps of successful episodes
@@ -64,7 +64,7 @@ def main(argv=None):
     E.add_common_args(ap)
     ap.add_argument("--checkpoint-ddpg", default=None, help="DDPG policy (folder, checkpoint or run); skips training")
     ap.add_argument("--algo", choices=("sac", "ddpg", "both"), default="both", help="with --train-only: which to train")
-    ap.add_argument("--lambda", dest="lam", type=float, default=None, help="refinement weight of ours (default 0.1)")
+    ap.add_argument("--lambda", dest="lam", type=float, default=None, help="refinement weight of ours (default: the preset's)")
     ap.add_argument("--skip-generalisation", action="store_true", help="no held-out arches row")
     args = ap.parse_args(argv)
     t_start = time.perf_counter()

@@ -6,7 +6,7 @@
 All N rollouts (full 20, quick 8) start from the same reset key (identical initial state and
 target --target, default lcca); only the policy-sampling keys differ (the env adds no noise), so
 the spread is the policy's own variability. Methods: the plain SAC policy with sampling on
-("RL"), and the same samples refined by the NMPC at --lambda (default: the preset's 0.1,
+("RL"), and the same samples refined by the NMPC at --lambda (default: the preset's, quick 0.1, full 0.7;
 "RL + NMPC"). Both methods use the same policy keys.
 
 Metrics, in mm (endojax.metrics.trajectory_consistency, 3D tip positions, world axes: x left,
