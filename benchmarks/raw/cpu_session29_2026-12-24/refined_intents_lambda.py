@@ -3,7 +3,7 @@ The per-step intent and executed command (Evaluator record=True) of session 26's
 deterministic, on the ablation's LSA episode 0 (seed 0; on the H200 it failed at lambda 0.4 after 200 steps
 with path ratio 0.06, and arrived at 0.7 in 32 steps), unrefined and refined at each given lambda, in the run's
 env (ENVSET) with the full preset's NMPC (reference at the intent's speed, at most 35 mm/s).
-Run: python refined_intents_lambda.py POLICY_FOLDER OUT_JSON LAMBDA [LAMBDA ...]
+Run: python refined_intents_lambda.py POLICY_FOLDER OUT_JSON LAMBDA [LAMBDA ...] [KEY=VALUE ...]  (NMPC overrides, as --nmpc)
 """
 import json
 import sys
@@ -18,13 +18,14 @@ preset = E.with_env_overrides(E.experiment_preset(False), ENVSET)
 env = E.experiment_env(preset)
 pol = E.load_policy_params(sys.argv[1])
 keys = E.keys_for_target(env, "lsa", 1, 0)
-lams = [float(x) for x in sys.argv[3:]]
+lams = [float(x) for x in sys.argv[3:] if "=" not in x]
+overrides = [x for x in sys.argv[3:] if "=" in x]
 rows = [("RL only", 0.0, False)] + [(f"lambda={lam}", lam, True) for lam in lams]
 lanes = E.concat_lanes(*(E.make_lanes(keys, refine_on=on, lambda_mpc=lam) for _, lam, on in rows))
-ncfg = E.experiment_nmpc_config(env, preset)
+ncfg = E.experiment_nmpc_config(env, preset, overrides)
 ev = E.make_evaluator(env, pol.spec, ncfg, block=lanes.size, record=True)
 r = ev.run(pol.params, lanes)
-out = {"hardware": E.hardware(), "nmpc_config": ncfg.__dict__, "compile_plus_first_block_s": ev.compile_s, "lanes": {}}
+out = {"hardware": E.hardware(), "nmpc_overrides": overrides, "nmpc_config": ncfg.__dict__, "compile_plus_first_block_s": ev.compile_s, "lanes": {}}
 for i, (name, lam, _on) in enumerate(rows):
     n = int(r["length"][i])
     u, x, tip = r["u_rl"][i, :n], r["u_exec"][i, :n], r["tip_mm"][i, :n + 1]
