@@ -35,6 +35,10 @@ N=${NMPCARGS:-}
 # The wheels (18 MB) and both algorithms' per-target policies (60 MB) exceed the 64 MiB a call carries: session 28
 # carried .whl + runs/gpu_policies/sac in one short call (copying sac to /tmp/pol), then runs/gpu_policies/ddpg in
 # the next on the same warm machine (30 s idle release), linking runs/gpu_policies/sac to /tmp/pol/sac if gone.
+# Session 29: the tracked tree grew to 21 MB, so .whl + all of sac no longer fits either; the ablation and the
+# trajectory study with --per-target --target T now load only sac/T (carry .whl + runs/gpu_policies/sac/lsa);
+# the comparison still needs every target: assemble /tmp/pol/sac over two calls (lsa+lcca with .whl, then bct
+# with ddpg: 60 MB) and copy it into runs/gpu_policies/sac (benchmarks/raw/gpu_h200_session29_2026-12-24/).
 TA=${TARGETARGS:-}
 [[ $W == *compare* ]] && ( /usr/bin/time -v timeout $T python3 experiments/compare_anatomies.py --checkpoint $SAC --checkpoint-ddpg $DDPG ${CMPARGS:-} $N ${ENVSET:-} --out $OUT/r/compare_anatomies > $OUT/r/compare.log 2>&1 ) &
 # The sampled ablation runs the deterministic one's program again: from the compilation cache.
