@@ -479,6 +479,35 @@ def test_intent_reference_speed_lets_a_stop_stand():
         dataclasses.replace(base, v_ref_mode="adaptive")
 
 
+def test_intent_reference_heading_lets_a_turn_in_place_through():
+    """A tip at rest on the axis whose intent stands and turns the J (v = 0, omega 0.8 rad/s), lambda 0.5, with the
+    curvature limit opened (eps 10 mm/s): the path-tangent heading reference pulls the rotation back towards the
+    straight path, the intent's heading (heading_ref_mode="intent") lets it through; a straight push is refined
+    alike by both."""
+    path = jnp.stack([jnp.linspace(0.0, 120.0, 41), jnp.zeros(41)], -1)
+    x0 = jnp.asarray([20.0, 0.0, 0.0, 0.0, 0.0])
+    base = nmpc.NMPCConfig.fast(horizon=5, d_max_mm=12.0, v_min_mm_s=0.0, v_ref_mm_s=35.0, tip_heading="lumen",
+                                v_ref_mode="intent", eps_mm_s=10.0)
+
+    def runner(cfg):
+        w = nmpc.cost_weights(cfg, jnp.float64)._replace(lambda_mpc=jnp.float64(0.5))
+
+        @jax.jit
+        def run(u_rl):
+            act = refine(lambda obs, c: (u_rl, c), cfg, w)
+            return act(jnp.zeros(1), init_carry((), cfg, (), jnp.float64), x0, path)[0]
+
+        return run
+
+    path_ref, intent_ref = runner(base), runner(dataclasses.replace(base, heading_ref_mode="intent"))
+    turn, push = jnp.asarray([0.0, 0.8]), jnp.asarray([20.0, 0.0])
+    cut, kept = float(path_ref(turn)[1]), float(intent_ref(turn)[1])
+    assert cut < 0.2 and kept > 0.75, (cut, kept)  # (measured 0.07 and 0.80)
+    np.testing.assert_allclose(np.asarray(intent_ref(push)), np.asarray(path_ref(push)), atol=1e-6)
+    with pytest.raises(ValueError, match="heading_ref_mode"):
+        dataclasses.replace(base, heading_ref_mode="lumen")
+
+
 def test_heading_gain_minus_one_solves_the_mirror_image():
     """With g = -1 rotation turns the heading the other way, so the problem mirrored about the (straight)
     centreline is solved by the same controls: checks that g reaches the rollout, the Gauss-Newton model,

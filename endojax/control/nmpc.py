@@ -99,6 +99,10 @@ class NMPCConfig:
     # intent's insertion speed clipped to [0, v_ref_mm_s], so a policy that stops, e.g. to turn the J at an
     # ostium, is not pulled forward by the reference; docs/experiments.md, sessions 27-28).
     v_ref_mode: str = "fixed"
+    # The reference heading in `refine`: "path" (the path tangent: the method) or "intent" (the tip heading turned
+    # by the intent's own rotation, theta_0 + g omega_RL k dt, so the heading cost does not fight a policy that
+    # turns the J at an ostium; in one LSA episode the path heading halved such a turn at lambda 0.4, session 29).
+    heading_ref_mode: str = "path"
     lambda_mpc: float = 0.1
     q_position_per_mm2: float = 0.04
     q_velocity_s2_per_mm2: float = 1.0 / 35.0**2
@@ -165,6 +169,8 @@ class NMPCConfig:
                 bad(f, getattr(self, f), "need a value >= 0")
         if self.v_ref_mode not in ("fixed", "intent"):
             bad("v_ref_mode", self.v_ref_mode, 'need "fixed" or "intent"')
+        if self.heading_ref_mode not in ("path", "intent"):
+            bad("heading_ref_mode", self.heading_ref_mode, 'need "path" or "intent"')
         if not 0.0 <= self.d_backoff < 0.5:
             bad("d_backoff", self.d_backoff, "need a fraction in [0, 0.5)")
         if not self.d_max_mm > 0:

@@ -106,6 +106,9 @@ def refine(
         if config.v_ref_mode == "intent":
             v_ref = jnp.clip(u_rl[0], 0.0, config.v_ref_mm_s)
         x_ref = kinematic.reference_trajectory(x0, path, h, config.dt_s, v_ref)
+        if config.heading_ref_mode == "intent":
+            k = jnp.arange(h + 1, dtype=x0.dtype)
+            x_ref = x_ref.at[:, 4].set(x0[4] + gain * u_rl[1] * config.dt_s * k)
         return nmpc.solve(config, x0, u_rl, x_ref, path, warm, weights, gain)
 
     def act_refined(obs, carry: RefineCarry, tip_state: jax.Array, path_xy: jax.Array, heading_gain=1.0):
