@@ -24,7 +24,7 @@ P=$RR; [ -f $RR/sac/policy/policy.json ] || [ -d $RR/sac/lcca/policy ] || P=$ROO
 # (per target: <algo>/<target>/ holds policy/ (a finished run) or only best_policy/ (a kept best: session 27))
 SAC=$P/sac/policy; DDPG=$P/ddpg/policy; PT=
 # per-target policies (train2.sh PERT=1): <algo>/<target>/policy; each study takes --per-target and the algo folder
-[ -d $P/sac/lcca ] && { SAC="$P/sac --per-target"; DDPG=$P/ddpg; }
+[ -d $P/sac/lcca ] || [ -d $P/sac/lsa ] && { SAC="$P/sac --per-target"; DDPG=$P/ddpg; }  # (one target carried: session 29)
 ls $P/sac $P/ddpg
 W=${WHICH:-compare ablation trajectory}  # which studies (e.g. WHICH=compare CMPARGS=--skip-generalisation TMO=330)
 # NMPCARGS: refinement overrides for all three (session 14), e.g.
