@@ -452,6 +452,18 @@ def test_lumen_heading_stops_the_tube_braking_a_j_tip():
     assert d.max() <= NEAR_WALL.d_max_mm * (1 + 1e-3) and float(info_lumen.plan_xy[-1, 0]) > 40.0
 
 
+def _one_refine(cfg, x0, path, lam):
+    """jit(u_RL -> u_exec): one `refine` call at lambda `lam` from tip state x0 on `path` (fresh carry, float64)."""
+    w = nmpc.cost_weights(cfg, jnp.float64)._replace(lambda_mpc=jnp.float64(lam))
+
+    @jax.jit
+    def run(u_rl):
+        act = refine(lambda obs, c: (u_rl, c), cfg, w)
+        return act(jnp.zeros(1), init_carry((), cfg, (), jnp.float64), x0, path)[0]
+
+    return run
+
+
 def test_intent_reference_speed_lets_a_stop_stand():
     """A tip at rest on the axis whose intent stops to turn the J (v = 0), lambda 0.5: the fixed reference
     (35 mm/s along the path) pulls the wire forward, the intent-speed reference (v_ref_mode="intent") keeps the
@@ -460,17 +472,7 @@ def test_intent_reference_speed_lets_a_stop_stand():
     x0 = jnp.asarray([20.0, 0.0, 0.0, 0.0, 0.0])
     base = nmpc.NMPCConfig.fast(horizon=5, d_max_mm=12.0, v_min_mm_s=0.0, v_ref_mm_s=35.0, tip_heading="lumen")
 
-    def runner(cfg):
-        w = nmpc.cost_weights(cfg, jnp.float64)._replace(lambda_mpc=jnp.float64(0.5))
-
-        @jax.jit
-        def run(u_rl):
-            act = refine(lambda obs, c: (u_rl, c), cfg, w)
-            return act(jnp.zeros(1), init_carry((), cfg, (), jnp.float64), x0, path)[0]
-
-        return run
-
-    fixed, intent = runner(base), runner(dataclasses.replace(base, v_ref_mode="intent"))
+    fixed, intent = (_one_refine(c, x0, path, 0.5) for c in (base, dataclasses.replace(base, v_ref_mode="intent")))
     stop, push = jnp.asarray([0.0, 0.8]), jnp.asarray([20.0, 0.0])
     assert float(fixed(stop)[0]) > 5.0  # pulled forward
     assert abs(float(intent(stop)[0])) < 0.5
@@ -489,17 +491,8 @@ def test_intent_reference_heading_lets_a_turn_in_place_through():
     base = nmpc.NMPCConfig.fast(horizon=5, d_max_mm=12.0, v_min_mm_s=0.0, v_ref_mm_s=35.0, tip_heading="lumen",
                                 v_ref_mode="intent", eps_mm_s=10.0)
 
-    def runner(cfg):
-        w = nmpc.cost_weights(cfg, jnp.float64)._replace(lambda_mpc=jnp.float64(0.5))
-
-        @jax.jit
-        def run(u_rl):
-            act = refine(lambda obs, c: (u_rl, c), cfg, w)
-            return act(jnp.zeros(1), init_carry((), cfg, (), jnp.float64), x0, path)[0]
-
-        return run
-
-    path_ref, intent_ref = runner(base), runner(dataclasses.replace(base, heading_ref_mode="intent"))
+    turned = dataclasses.replace(base, heading_ref_mode="intent")
+    path_ref, intent_ref = (_one_refine(c, x0, path, 0.5) for c in (base, turned))
     turn, push = jnp.asarray([0.0, 0.8]), jnp.asarray([20.0, 0.0])
     cut, kept = float(path_ref(turn)[1]), float(intent_ref(turn)[1])
     assert cut < 0.2 and kept > 0.75, (cut, kept)  # (measured 0.07 and 0.80)
