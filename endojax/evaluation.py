@@ -855,17 +855,17 @@ def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoi
     best policy (`best_policy/`) is loaded in place of its final one (`policy_source`; provenance
     "selected" says which, and printed).
     With --per-target: ({target: LoadedPolicy} or None, provenance), one policy per target from
-    <run-root>/<algorithm>/<target>/ (trained together by `train_targets_with_budget`); a
-    `checkpoint` is then a folder holding one policy (or run) folder per target, of which only `targets`
-    (default: all of TARGETS) are loaded: a study of one target needs only that target's folder.
+    <run-root>/<algorithm>/<target>/ (trained together by `train_targets_with_budget`); only `targets`
+    (default: all of TARGETS) are trained, or, from a `checkpoint` (then a folder holding one policy or run
+    folder per target), loaded: a study of one target needs only that target's policy.
     """
     per_target = bool(getattr(args, "per_target", False))
+    wanted = TARGETS if targets is None else tuple(targets)
+    unknown = [t for t in wanted if t not in TARGETS]
+    if per_target and unknown:
+        raise ValueError(f"provide_policy: unknown targets {unknown}; the experiments' targets are {TARGETS}")
     if checkpoint:
         if per_target:
-            wanted = TARGETS if targets is None else tuple(targets)
-            unknown = [t for t in wanted if t not in TARGETS]
-            if unknown:
-                raise ValueError(f"provide_policy: unknown targets {unknown}; the experiments' targets are {TARGETS}")
             chosen = {t: _selected_policy(Path(checkpoint) / t, f"{algorithm} {t}") for t in wanted}
             pols = {t: p for t, (p, _) in chosen.items()}
             specs = {t: p.spec for t, p in pols.items()}
@@ -887,10 +887,10 @@ def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoi
     if args.total_env_steps:
         config = config.replace(total_env_steps=int(args.total_env_steps))
     if per_target:
-        runs = train_targets_with_budget(env, config, run_dir, TARGETS, budget_s=budget,
+        runs = train_targets_with_budget(env, config, run_dir, wanted, budget_s=budget,
                                          env_name=f"NavigationEnv(default arch, {preset.name})")
         # (the targets step together: one env-step count, finished flag and wall clock)
-        t = {**runs[TARGETS[0]], "checkpoint": {k: r["checkpoint"] for k, r in runs.items()}}
+        t = {**runs[wanted[0]], "checkpoint": {k: r["checkpoint"] for k, r in runs.items()}}
     else:
         t = train_with_budget(env, config, run_dir, budget_s=budget, trainer_eval=preset.trainer_eval,
                               env_name=f"NavigationEnv(default arch, {'/'.join(TARGETS)}, {preset.name})")
@@ -905,7 +905,7 @@ def provide_policy(algorithm: str, args, preset: ExperimentPreset, env, checkpoi
     if per_target:
         # (the final policy is exported to <target>/policy either way, as the device scripts send it back)
         chosen = {k: _selected_policy(run_dir / k, f"{algorithm} {k}", load_policy_params(
-            runs[k]["checkpoint"], export_dir=run_dir / k / "policy")) for k in TARGETS}
+            runs[k]["checkpoint"], export_dir=run_dir / k / "policy")) for k in wanted}
         pols = {k: p for k, (p, _) in chosen.items()}
         info["policy_folder"] = {k: str(p.folder) for k, p in pols.items()}
         info["selected"] = {k: sel for k, (_, sel) in chosen.items()}

@@ -66,14 +66,24 @@ def main(argv=None):
     ap.add_argument("--algo", choices=("sac", "ddpg", "both"), default="both", help="with --train-only: which to train")
     ap.add_argument("--lambda", dest="lam", type=float, default=None, help="refinement weight of ours (default: the preset's)")
     ap.add_argument("--skip-generalisation", action="store_true", help="no held-out arches row")
+    ap.add_argument("--train-targets", default=None,
+                    help="with --train-only --per-target: train only these targets (comma-separated, e.g. lcca), "
+                         "in <run-root>/<algo>/<target>/ as one vmapped program of that many members")
     args = ap.parse_args(argv)
+    train_targets = None
+    if args.train_targets is not None:
+        if not (args.train_only and args.per_target):
+            ap.error("--train-targets needs --train-only and --per-target (the comparison evaluates every target)")
+        train_targets = tuple(t.strip().lower() for t in args.train_targets.split(",") if t.strip())
+        if not train_targets or any(t not in E.TARGETS for t in train_targets):
+            ap.error(f"--train-targets {args.train_targets!r}: choose from {', '.join(E.TARGETS)}")
     t_start = time.perf_counter()
     preset, env = E.setup(args)
     want = ("sac", "ddpg") if args.algo == "both" or not args.train_only else (args.algo,)
     pols, prov = {}, {}
     for algo in want:
         ck = args.checkpoint if algo == "sac" else args.checkpoint_ddpg
-        pols[algo], prov[algo] = E.provide_policy(algo, args, preset, env, ck)
+        pols[algo], prov[algo] = E.provide_policy(algo, args, preset, env, ck, targets=train_targets)
     if args.train_only or any(p is None for p in pols.values()):
         if any(p is None for p in pols.values()):
             print("training not finished: run the same command again to resume")

@@ -4,6 +4,8 @@ Uses the quick experiment preset's env, network sizes, NMPC and block, so the co
 the one tests/test_experiments_quick.py runs too (one env and evaluator for both: tests/conftest.py).
 """
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -164,6 +166,36 @@ def test_command_line_overrides_reach_the_preset_and_the_trainer(monkeypatch, tm
     args = ap.parse_args(["--quick", "--no-cache", "--run-root", str(tmp_path)])
     E.provide_policy("sac", args, preset, env)
     assert seen["config"].total_env_steps == preset.train.total_env_steps != 96
+
+
+def test_per_target_training_of_chosen_targets(monkeypatch, tmp_path):
+    """compare_anatomies --train-only --per-target --train-targets lcca trains only the LCCA member
+    (`provide_policy(targets=)`), and the flag is refused where the comparison needs every target."""
+    import importlib.util
+
+    seen = {}
+
+    def fake_train(env, config, run_dir, targets, **kw):
+        seen["targets"], seen["run_dir"] = tuple(targets), run_dir
+        return {t: {"finished": False, "env_steps": 64, "checkpoint": None, "wall_clock_s": 0.0, "summary": None}
+                for t in targets}
+
+    monkeypatch.setattr(E, "train_targets_with_budget", fake_train)
+    monkeypatch.setattr(E, "experiment_env", lambda preset, tree=None: "env")
+    spec = importlib.util.spec_from_file_location(
+        "compare_anatomies_cli", Path(__file__).resolve().parents[1] / "experiments" / "compare_anatomies.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    base = ["--quick", "--no-cache", "--run-root", str(tmp_path), "--train-only", "--per-target", "--algo", "sac"]
+    prov = script.main(base + ["--train-targets", "LCCA"])
+    assert seen["targets"] == ("lcca",) and seen["run_dir"] == tmp_path / "sac"
+    assert not prov["sac"]["finished"] and set(prov["sac"]["checkpoint"]) == {"lcca"}
+    script.main(base)
+    assert seen["targets"] == E.TARGETS
+    for bad in (base[:4] + ["--per-target", "--train-targets", "lcca"],  # not --train-only
+                base + ["--train-targets", "rca"], base + ["--train-targets", ","]):
+        with pytest.raises(SystemExit):
+            script.main(bad)
 
 
 def test_env_overrides_from_the_command_line(monkeypatch):

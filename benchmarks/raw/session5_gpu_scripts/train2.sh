@@ -23,6 +23,7 @@
 # (agents.train.time_box_allows_next_chunk), and C below is 150 s with PERT=1: e.g. BUDGET_sac=430 TMO_sac=575
 # stops after the chunk ending at ~423 s; keep TMO + ~60 s (exports, install) under the call's 600 s.
 # PERT=1: one policy per target (--per-target: the three trained together as one vmapped program, runs/.../<algo>/<target>/).
+# TTARGETS: with PERT=1, train only these targets (--train-targets, e.g. TTARGETS=lcca: session 30).
 set -u
 # TRAINSET: --train-set flags (session 26), e.g. TRAINSET="--train-set checkpoint_replay=False" for a run that
 # will not be resumed (the budget-end checkpoints then skip the replay: C below can be small, CKPT_S=30).
@@ -49,7 +50,7 @@ for a in ${ALGOS:-sac ddpg}; do
   # the budget-end checkpoint with the replay takes ~18-40 s per policy (3 policies with PERT=1)
   C=${CKPT_S:-$([ -n "$PT" ] && echo 150 || echo 30)}
   [ "$T" -lt $((B + C)) ] && { echo "TMO_$a $T < BUDGET + $C s (the budget-end checkpoint): using $((B + C))"; T=$((B + C)); }
-  ( /usr/bin/time -v timeout $T python3 experiments/compare_anatomies.py --train-only --algo $a $PT ${ENVSET:-} ${TRAINSET:-} --budget-s $B --total-env-steps ${STEPS:-2000000} \
+  ( /usr/bin/time -v timeout $T python3 experiments/compare_anatomies.py --train-only --algo $a $PT ${ENVSET:-} ${TRAINSET:-} --budget-s $B --total-env-steps ${STEPS:-2000000} ${TTARGETS:+--train-targets $TTARGETS} \
       --run-root $ROOT/runs/experiments/full --out $OUT/r/train_$a > $OUT/r/train_$a.log 2>&1 ) &
   [ $PAR = 1 ] && sleep 2 || wait
 done
