@@ -303,8 +303,11 @@ def test_gradients_of_u0_match_finite_differences():
         x_ref = K.reference_trajectory(x0, path, cfg.horizon, cfg.dt_s, cfg.v_ref_mm_s)
         return jnp.dot(c, nmpc.solve(cfg, x0, u_rl, x_ref, path, None, w).u[0])
 
-    f = jax.jit(loss)
-    grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(u_rl, x0, w0)
+    # One compiled program for both: the finite differences read its value (a separate jit of `loss` was
+    # a second compile of the forward solve, ~7 s on the 2-core CPU; a call of this one costs ~20 ms).
+    value_and_grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2)))
+    f = lambda u_rl, x0, w: value_and_grad(u_rl, x0, w)[0]
+    _, grads = value_and_grad(u_rl, x0, w0)
     cases = [("u_rl", u_rl, lambda v: f(v, x0, w0), grads[0]),
              ("x0", x0, lambda v: f(u_rl, v, w0), grads[1]),
              ("weights", flat_w, lambda v: f(u_rl, x0, unflat(v)), jax.flatten_util.ravel_pytree(grads[2])[0])]
