@@ -83,17 +83,19 @@ def test_detector_trains_on_a_tiny_setup(arch_bank):
     lumens = jax.jit(lambda b: fluoro.lumen_bank(b, rot, fc))(bank)
     state = det.make_train_state(TINY, jax.random.PRNGKey(0))
 
-    @jax.jit
-    def train(state, key):  # a Python loop of steps: XLA:CPU runs convolutions in a scan body far slower
-        return det.train_step(state, *det.synthetic_batch(key, bank, lumens, rot, fc, wc, 32), TINY)
+    # Three programs in all: the batch of 32 (training and, eight times, the evaluation's frames), the step, and the
+    # evaluation's detection; a separate batch of 256 and a separate detect() compiled two more (~7 s on CPU).
+    batch = jax.jit(lambda key: det.synthetic_batch(key, bank, lumens, rot, fc, wc, 32))
+    step = jax.jit(lambda state, batch: det.train_step(state, *batch, TINY))
 
-    for i in range(250):
-        state, metrics = train(state, jax.random.PRNGKey(100 + i))
+    for i in range(250):  # a Python loop of steps: XLA:CPU runs convolutions in a scan body far slower
+        state, metrics = step(state, batch(jax.random.PRNGKey(100 + i)))
     assert np.isfinite(float(metrics["loss"]))
 
-    images, tip_px, visible = jax.jit(lambda k: det.synthetic_batch(k, bank, lumens, rot, fc, wc, 256))(
-        jax.random.PRNGKey(999))  # fresh wires and noise
-    pred, conf = jax.jit(lambda im: det.detect_pixels(state.params, im, TINY))(images)
+    images, tip_px, visible = (jnp.concatenate(a) for a in zip(*(batch(k) for k in jax.random.split(
+        jax.random.PRNGKey(999), 8))))  # 256 fresh wires and noise
+    (pred, conf), (pos_mm, conf2) = jax.jit(lambda p, im: (det.detect_pixels(p, im, TINY), det.detect(p, im[:4], TINY)))(
+        state.params, images)
     vis = np.asarray(visible)
     err = np.linalg.norm(np.asarray(pred - tip_px), axis=-1)[vis]
     # A detector that ignores the image can do no better than the mean tip position (~5.5 px here).
@@ -103,7 +105,6 @@ def test_detector_trains_on_a_tiny_setup(arch_bank):
     c = np.asarray(conf)
     assert (~vis).sum() >= 5 and c[vis].mean() > c[~vis].mean() + 0.2
     # detect() reports the same position in image-plane mm.
-    pos_mm, conf2 = jax.jit(lambda im: det.detect(state.params, im, TINY))(images[:4])
     np.testing.assert_allclose(pos_mm, fluoro.pixel_to_uv(pred[:4], fc), atol=1e-3)
     np.testing.assert_allclose(conf2, conf[:4], atol=1e-6)
 
