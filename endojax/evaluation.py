@@ -829,7 +829,8 @@ def add_common_args(ap) -> None:
                          "--train-set checkpoint_replay=False --train-set eval_every_chunks=4")
     ap.add_argument("--per-target", action="store_true",
                     help="one policy per target and algorithm (trained together, one vmapped program; "
-                         "<run-root>/<algo>/<target>/) instead of one policy for the three targets")
+                         "<run-root>/<algo>/<target>/) instead of one policy for the three targets; the ablation "
+                         "and the trajectory study train or load only their --target's")
 
 
 def policy_env_differences(pol: LoadedPolicy, env, label: str = "policy") -> dict:
