@@ -314,26 +314,31 @@ def test_experiments_state_weight_scale_spreads_the_refinement_authority():
     x0 = np.concatenate([pos, np.zeros((n, 2)), heading[:, None]], -1).astype(np.float32)
     u_rl = np.stack([rng.uniform(0.0, 35.0, n), rng.uniform(-3.14, 3.14, n)], -1).astype(np.float32)
 
-    def shares(kw):
-        cfg = nmpc.default_config(**kw)
-        w0 = nmpc.cost_weights(cfg, jnp.float32)
+    kw = dict(E.experiment_preset(False).nmpc_kw)
+    cfg_scaled = nmpc.default_config(**kw)
+    cfg = nmpc.default_config(**{k: v for k, v in kw.items() if not k.startswith("q_")})
+    # The state weights reach the solve only as its (traced) cost weights: one compiled solve serves both
+    # configs, which differ in nothing else (a second jit of the scaled config's solve cost ~13 s on CPU).
+    assert cfg_scaled.replace(**{k: getattr(cfg, k) for k in kw if k.startswith("q_")}) == cfg != cfg_scaled
 
-        def one(x, u, lam):
-            xr = kinematic.reference_trajectory(x, jnp.asarray(path), cfg.horizon, cfg.dt_s, cfg.v_ref_mm_s)
-            return nmpc.solve(cfg, x, u, xr, jnp.asarray(path), None, w0._replace(lambda_mpc=lam)).u[0]
+    def one(x, u, w):
+        xr = kinematic.reference_trajectory(x, jnp.asarray(path), cfg.horizon, cfg.dt_s, cfg.v_ref_mm_s)
+        return nmpc.solve(cfg, x, u, xr, jnp.asarray(path), None, w).u[0]
 
-        f = jax.jit(jax.vmap(one, in_axes=(0, 0, None)))
+    f = jax.jit(jax.vmap(one, in_axes=(0, 0, None)))
+
+    def shares(config):
+        w0 = nmpc.cost_weights(config, jnp.float32)
         norm = {}
         for lam in (0.0, 0.1, 0.5, 1.0):
-            d = np.asarray(f(x0, u_rl, jnp.float32(lam))) - u_rl
+            d = np.asarray(f(x0, u_rl, w0._replace(lambda_mpc=jnp.float32(lam)))) - u_rl
             norm[lam] = float(np.mean(np.sqrt(np.sum(np.asarray(w0.r) * d * d, -1))))
         span = norm[1.0] - norm[0.0]
         assert span > 0.1, norm  # lambda = 1 ignores the intent: far from the projected intent
         return {lam: (norm[lam] - norm[0.0]) / span for lam in (0.1, 0.5)}
 
-    kw = dict(E.experiment_preset(False).nmpc_kw)
-    scaled = shares(kw)
-    unscaled = shares({k: v for k, v in kw.items() if not k.startswith("q_")})
+    scaled = shares(cfg_scaled)
+    unscaled = shares(cfg)
     # Measured (H 5, v_ref 35, v_min -35 since session 15): unscaled 0.75 at lambda 0.1 (1.01 at 0.5); scaled
     # 0.05 at 0.1, 0.38 at 0.5 (H 20, v_ref 15, v_min 0 before: 0.66 (0.91); 0.16, 0.53).
     assert unscaled[0.1] > 0.5, unscaled
