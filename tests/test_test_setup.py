@@ -38,8 +38,6 @@ def test_this_worker_runs_on_its_share():
     worker, count = os.environ.get("PYTEST_XDIST_WORKER"), int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
     if worker is None or count < 2 or not hasattr(os, "sched_getaffinity"):
         pytest.skip("not one of several xdist workers (nothing is pinned)")
-    if os.environ.get("ENDOJAX_TEST_PIN_WORKERS", "1") == "0":
-        pytest.skip("pinning switched off (ENDOJAX_TEST_PIN_WORKERS=0)")
     cpus = os.cpu_count() or 1
     if count > cpus:
         pytest.skip("more workers than cores: left unpinned")
