@@ -9,10 +9,7 @@ def _pin_xdist_worker() -> None:
     Unpinned, each worker's XLA:CPU pools take every core, and on the 2-core CI machine the two workers
     fight over them: a 16-lane physics step of the quick env took 919-974 ms and its compile 44-47 s with
     two such processes at once, against 513-516 ms and 33-34 s with each pinned to one core (2-core AMD
-    EPYC, session 30). XLA sizes its pools by the affinity mask, so pinning sets them too.
-    ENDOJAX_TEST_PIN_WORKERS=0 leaves the workers unpinned (to compare whole-suite times)."""
-    if os.environ.get("ENDOJAX_TEST_PIN_WORKERS", "1") == "0":
-        return
+    EPYC, session 30). XLA sizes its pools by the affinity mask, so pinning sets them too."""
     worker, count = os.environ.get("PYTEST_XDIST_WORKER", ""), os.environ.get("PYTEST_XDIST_WORKER_COUNT", "")
     if not (worker.startswith("gw") and worker[2:].isdigit() and count.isdigit()) or not hasattr(os, "sched_setaffinity"):
         return
