@@ -4,8 +4,6 @@ Uses the quick experiment preset's env, network sizes, NMPC and block, so the co
 the one tests/test_experiments_quick.py runs too (one env and evaluator for both: tests/conftest.py).
 """
 
-from pathlib import Path
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -168,11 +166,9 @@ def test_command_line_overrides_reach_the_preset_and_the_trainer(monkeypatch, tm
     assert seen["config"].total_env_steps == preset.train.total_env_steps != 96
 
 
-def test_per_target_training_of_chosen_targets(monkeypatch, tmp_path):
+def test_per_target_training_of_chosen_targets(monkeypatch, tmp_path, experiment_script):
     """compare_anatomies --train-only --per-target --train-targets lcca trains only the LCCA member
     (`provide_policy(targets=)`), and the flag is refused where the comparison needs every target."""
-    import importlib.util
-
     seen = {}
 
     def fake_train(env, config, run_dir, targets, **kw):
@@ -182,10 +178,7 @@ def test_per_target_training_of_chosen_targets(monkeypatch, tmp_path):
 
     monkeypatch.setattr(E, "train_targets_with_budget", fake_train)
     monkeypatch.setattr(E, "experiment_env", lambda preset, tree=None: "env")
-    spec = importlib.util.spec_from_file_location(
-        "compare_anatomies_cli", Path(__file__).resolve().parents[1] / "experiments" / "compare_anatomies.py")
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = experiment_script("compare_anatomies")
     base = ["--quick", "--no-cache", "--run-root", str(tmp_path), "--train-only", "--per-target", "--algo", "sac"]
     prov = script.main(base + ["--train-targets", "LCCA"])
     assert seen["targets"] == ("lcca",) and seen["run_dir"] == tmp_path / "sac"
