@@ -185,8 +185,9 @@ def test_per_target_training_of_chosen_targets(monkeypatch, tmp_path, experiment
     assert not prov["sac"]["finished"] and set(prov["sac"]["checkpoint"]) == {"lcca"}
     script.main(base)
     assert seen["targets"] == E.TARGETS
-    for bad in (base[:4] + ["--per-target", "--train-targets", "lcca"],  # not --train-only
-                base + ["--train-targets", "rca"], base + ["--train-targets", ","]):
+    not_train_only = [a for a in base if a != "--train-only"]
+    for bad in (not_train_only + ["--train-targets", "lcca"], base + ["--train-targets", "rca"],
+                base + ["--train-targets", ","]):
         with pytest.raises(SystemExit):
             script.main(bad)
 
