@@ -36,10 +36,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from endojax import kernel_profile
+from endojax import kernel_profile, overrides
 from endojax.anatomy.arch import default_arch
-from endojax.env.navigation import NavigationEnv, make_env
+from endojax.env.navigation import NavigationConfig, NavigationEnv, make_env
 from endojax.sim import physics as physics_lib
+from endojax.sim.guidewire import GuidewireConfig
 from experiments_common import device_name, device_slug
 
 
@@ -137,7 +138,8 @@ def _totals_record(acc: dict) -> dict:
 def _record(env: NavigationEnv, batch: int) -> dict:
     return {"batch": batch, "n_segments": env.wire.n_segments, "substeps": env.substeps,
             "timestep_s": env.wire.timestep_s, "sdf": env.config.sdf,
-            "contact_slots": int(env.physics.mj_model.npair), "solver_iterations": env.wire.solver_iterations}
+            "contact_slots": int(env.physics.mj_model.npair), "solver_iterations": env.wire.solver_iterations,
+            "ls_iterations": env.wire.ls_iterations}
 
 
 def bench_one(env: NavigationEnv, batch: int, steps: int, repeats: int) -> dict:
@@ -321,9 +323,14 @@ def main(argv=None):
     ap.add_argument("--trace", action="store_true", help="instead: trace the first batch and segment count's "
                     "rollout (--steps control steps) with the JAX profiler and write its kernel time per physics "
                     "stage and its top kernels (env_trace_<device>.json and .md)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="NavigationConfig or GuidewireConfig override, e.g. solver_iterations=4 (repeatable); "
+                    "recorded in each row as `overrides`")
     ap.add_argument("--tag", default="", help="suffix of the output file names")
     ap.add_argument("--out", default="benchmarks")
     args = ap.parse_args(argv)
+    env_overrides = overrides.parse_overrides(
+        args.set, overrides.field_names(NavigationConfig, GuidewireConfig), flag="--set", what="env/wire")
 
     name = device_name()
     out = Path(args.out)
@@ -334,17 +341,18 @@ def main(argv=None):
     records = []
 
     def env_for(nseg, sdf):
-        kw = segments_to_wire(nseg)
+        kw = {**segments_to_wire(nseg), **env_overrides}
         if args.timestep:
             kw["timestep_s"] = args.timestep
-        return make_env(tree, sdf=sdf, **kw)
+        return make_env(tree, **{**kw, "sdf": sdf})
 
     if args.stages:
         rows = []
         for sdf_mode in args.sdf.split(","):
             env = env_for(segments[0], sdf_mode)
             prof = stage_profile(env, batches[0])
-            rows.append({"device": name, **_record(env, batches[0]), "seconds_per_call": prof})
+            rows.append({"device": name, "overrides": env_overrides, **_record(env, batches[0]),
+                         "seconds_per_call": prof})
             print(json.dumps(rows[-1]), flush=True)
         out.mkdir(parents=True, exist_ok=True)
         (out / f"env_stages_{device_slug(name)}.json").write_text(json.dumps(rows, indent=1))
@@ -355,7 +363,8 @@ def main(argv=None):
         for sdf_mode in args.sdf.split(","):
             env = env_for(segments[0], sdf_mode)
             prof = trace_profile(env, batches[0], args.steps)
-            recs.append({"device": name, **_record(env, batches[0]), "steps_per_call": args.steps,
+            recs.append({"device": name, "overrides": env_overrides, **_record(env, batches[0]),
+                         "steps_per_call": args.steps,
                          "env_steps_per_s": batches[0] * args.steps / (prof.wall_us * 1e-6),
                          "kernels_per_physics_step": prof.kernels_per_call / (args.steps * env.substeps),
                          **prof.to_json()})
@@ -371,7 +380,7 @@ def main(argv=None):
         return recs
 
     if args.stress_env_steps:
-        rec = {"device": name, **stress(env_for(segments[0], args.sdf.split(",")[0]), batches[0],
+        rec = {"device": name, "overrides": env_overrides, **stress(env_for(segments[0], args.sdf.split(",")[0]), batches[0],
                                          args.stress_env_steps, args.stress_chunk)}
         print(json.dumps(rec), flush=True)
         records.append(rec)
@@ -387,7 +396,7 @@ def main(argv=None):
                     print(f"budget of {args.budget_s:.0f} s spent: skipping sdf={sdf_mode} segments={nseg} "
                           f"batch={batch}", flush=True)
                     continue
-                rec = {"device": name, **bench_one(env, batch, args.steps, args.repeats)}
+                rec = {"device": name, "overrides": env_overrides, **bench_one(env, batch, args.steps, args.repeats)}
                 records.append(rec)
                 print(json.dumps(rec), flush=True)
                 path = write(records, out, name, args.tag, args.steps)

@@ -194,6 +194,8 @@ def test_tendon_sensor_equals_arc_length():
     ("tip_length_mm", 80.0, "tip_length_mm"),
     ("condim", 2, "condim"),
     ("armature_factor", 0.0, "unstable"),
+    ("solver", "PGS", "solver"),
+    ("solver_tolerance", -1.0, "solver_tolerance"),
 ])
 def test_bad_config_is_refused_with_the_field_named(field, value, needle):
     kw = dict(SHORT, **{field: value})
@@ -201,3 +203,12 @@ def test_bad_config_is_refused_with_the_field_named(field, value, needle):
         kw["relax_time_s"] = 0.0
     with pytest.raises(ValueError, match=needle):
         gw.build_mjcf(gw.GuidewireConfig(**kw))
+
+
+def test_solver_settings_reach_the_compiled_model():
+    c = gw.GuidewireConfig(**SHORT, solver="CG", solver_iterations=5, ls_iterations=3, solver_tolerance=1e-6)
+    m = compile_model(c)
+    assert m.opt.solver == mujoco.mjtSolver.mjSOL_CG
+    assert (m.opt.iterations, m.opt.ls_iterations) == (5, 3)
+    assert m.opt.tolerance == pytest.approx(1e-6)
+    assert compile_model(gw.GuidewireConfig(**SHORT)).opt.solver == mujoco.mjtSolver.mjSOL_NEWTON

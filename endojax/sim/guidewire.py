@@ -124,7 +124,11 @@ class GuidewireConfig:
         of the wire (> 1).
       insert_force_max_un: force limit of the insertion drive [uN] (2e6 uN = 2 N);
       rotate_torque_max_un_mm: torque limit of the rotation drive [uN mm] (1e6 uN mm = 1 mN m).
-      solver_iterations / ls_iterations: MuJoCo constraint solver (Newton) iterations and line-search iterations.
+      solver: MuJoCo's constraint solver, "Newton" (default: a Cholesky of the nv x nv Hessian per iteration) or
+        "CG" (conjugate gradients preconditioned by the factorised mass matrix: no factorisation per iteration).
+      solver_iterations / ls_iterations: constraint solver iterations and line-search iterations (upper bounds:
+        the solver stops early once every environment of a batch has converged to solver_tolerance).
+      solver_tolerance: MuJoCo's relative cost-improvement tolerance for that early stop (dimensionless).
     Actuator limits
       v_insert_max_mm_s: |insertion velocity| limit [mm/s]; omega_max_rad_s: |rotation rate| limit [rad/s].
     Wall contact (MuJoCo soft contact, written into each capsule's <pair>)
@@ -181,8 +185,10 @@ class GuidewireConfig:
     drive: str = "hold"
     drive_time_constant_s: float = 0.05
     drive_slip_factor: float = 1.5
+    solver: str = "Newton"
     solver_iterations: int = 8
     ls_iterations: int = 8
+    solver_tolerance: float = 1e-8
     v_insert_max_mm_s: float = 35.0
     omega_max_rad_s: float = 3.14
     friction: float = 0.1
@@ -257,6 +263,10 @@ class GuidewireConfig:
         if self.condim == 3 and not self.friction >= MIN_FRICTION:
             bad("friction", self.friction, f"condim 3 needs friction >= {MIN_FRICTION} (see the condim docstring); "
                 "use condim=1 for a frictionless wall")
+        if self.solver not in ("Newton", "CG"):
+            bad("solver", self.solver, 'use "Newton" or "CG"')
+        if not self.solver_tolerance >= 0:
+            bad("solver_tolerance", self.solver_tolerance, "must be >= 0")
         if self.solver_iterations < 1 or self.ls_iterations < 1:
             bad("solver_iterations/ls_iterations", (self.solver_iterations, self.ls_iterations), "must be >= 1")
         if self.j_tip and self.n_tip > 0 and self.j_radius_mm * self.j_angle_rad > self.length_mm:
@@ -407,7 +417,8 @@ def build_mjcf(config: GuidewireConfig, insertion_point: Sequence[float] = (0.0,
     w(f'<mujoco model="guidewire_{n}seg_{c.joint}">')
     w('  <compiler angle="radian" autolimits="true"/>')
     w(f'  <option timestep="{c.timestep_s:.9g}" integrator="{c.integrator}" jacobian="dense" cone="pyramidal" '
-      f'solver="Newton" iterations="{c.solver_iterations}" ls_iterations="{c.ls_iterations}" '
+      f'solver="{c.solver}" iterations="{c.solver_iterations}" ls_iterations="{c.ls_iterations}" '
+      f'tolerance="{c.solver_tolerance:.9g}" '
       f'gravity="{_f(c.gravity_mm_s2)}"/>')
     # userdata: each contact slot's point along its capsule from the last step (endojax.sim.contact)
     n_slots = ((c.n_body - 1) * c.body_contact_slots + c.n_tip * c.tip_contact_slots) if c.wall_contact else 0
