@@ -719,8 +719,11 @@ def _presets() -> dict:
 
     quick = ExperimentPreset(
         name="quick",
-        # 7-segment wire and 12-step episodes: the MJX programs compile in about a minute on CPU.
-        env_kw=(("max_steps", 12), ("n_body", 4), ("n_tip", 3)) + MILD_RANDOMISATION,
+        # 7-segment wire and 12-step episodes: the MJX programs compile in about a minute on CPU. The grid SDF
+        # (as the CPU training preset): 12.5x the analytic union's env steps/s for 16 lanes of this wire on the
+        # 2-core EPYC (346 against 27.6, session 31); the quick tests' group ran in 388 s against 450 s (1 mm: 407 s).
+        # Its 0.5 mm grid (100 MB, embedded as a constant in every compiled program) takes ~18 s to build.
+        env_kw=(("max_steps", 12), ("n_body", 4), ("n_tip", 3), ("sdf", "grid")) + MILD_RANDOMISATION,
         train=train_preset("cpu-toy", num_envs=4, unroll_length=8, episode_length=12, replay_capacity_episodes=20,
                            learning_starts_env_steps=64, random_actions_env_steps=64, total_env_steps=256,
                            unrolls_per_chunk=2, eval_every_chunks=0, eval_episodes=4, checkpoint_every_chunks=0,
