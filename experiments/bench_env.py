@@ -380,8 +380,9 @@ def main(argv=None):
         return recs
 
     if args.stress_env_steps:
-        rec = {"device": name, "overrides": env_overrides, **stress(env_for(segments[0], args.sdf.split(",")[0]), batches[0],
-                                         args.stress_env_steps, args.stress_chunk)}
+        env = env_for(segments[0], args.sdf.split(",")[0])
+        rec = {"device": name, "overrides": env_overrides,
+               **stress(env, batches[0], args.stress_env_steps, args.stress_chunk)}
         print(json.dumps(rec), flush=True)
         records.append(rec)
         path = write(records, out, name, args.tag or "stress", args.stress_chunk)
@@ -396,7 +397,8 @@ def main(argv=None):
                     print(f"budget of {args.budget_s:.0f} s spent: skipping sdf={sdf_mode} segments={nseg} "
                           f"batch={batch}", flush=True)
                     continue
-                rec = {"device": name, "overrides": env_overrides, **bench_one(env, batch, args.steps, args.repeats)}
+                rec = {"device": name, "overrides": env_overrides,
+                       **bench_one(env, batch, args.steps, args.repeats)}
                 records.append(rec)
                 print(json.dumps(rec), flush=True)
                 path = write(records, out, name, args.tag, args.steps)

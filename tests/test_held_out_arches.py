@@ -28,8 +28,8 @@ def test_held_out_arches_are_never_training_arches(quick, train_bank):
     assert len({c.arch_type for c in configs}) == min(len(configs), len(ARCH_TYPES))
 
 
-def test_env_on_the_held_out_bank_serves_the_three_targets():
-    preset = E.experiment_preset(True)
+def test_env_on_the_held_out_bank_serves_the_three_targets(quick_preset_exact_lumen):
+    preset = quick_preset_exact_lumen
     bank, _ = E.held_out_bank(preset)
     env = E.experiment_env(preset, bank)
     assert env.banked and env.n_anatomies == preset.held_out_arches

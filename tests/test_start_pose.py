@@ -5,8 +5,6 @@ reached through the descending aorta's wall), e.g. on the quick generalisation b
 every method alike.
 """
 
-import dataclasses
-
 import numpy as np
 import pytest
 
@@ -28,11 +26,9 @@ def test_candidates_start_at_zero_and_widen_both_ways():
 
 
 @pytest.fixture(scope="module")
-def held_out_env():
-    """The quick preset's env on its held-out bank, with the exact (analytic) lumen: the start pose is checked
-    against the SDF the full experiments use, and the quick preset's grids would cost ~18 s per arch to build."""
-    preset = E.experiment_preset(True)
-    preset = dataclasses.replace(preset, env_kw=tuple(kv for kv in preset.env_kw if kv[0] != "sdf"))
+def held_out_env(quick_preset_exact_lumen):
+    """The quick preset's env on its held-out bank, with the analytic lumen the full experiments use."""
+    preset = quick_preset_exact_lumen
     bank, _ = E.held_out_bank(preset)
     return E.experiment_env(preset, bank)
 
