@@ -36,11 +36,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from endojax import kernel_profile, overrides
+from endojax import kernel_profile
 from endojax.anatomy.arch import default_arch
-from endojax.env.navigation import NavigationConfig, NavigationEnv, make_env
+from endojax.env.navigation import NavigationEnv, make_env, parse_env_overrides
 from endojax.sim import physics as physics_lib
-from endojax.sim.guidewire import GuidewireConfig
 from experiments_common import device_name, device_slug
 
 
@@ -323,16 +322,16 @@ def main(argv=None):
     ap.add_argument("--trace", action="store_true", help="instead: trace the first batch and segment count's "
                     "rollout (--steps control steps) with the JAX profiler and write its kernel time per physics "
                     "stage and its top kernels (env_trace_<device>.json and .md)")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="NavigationConfig or GuidewireConfig override, e.g. solver_iterations=4 (repeatable); "
-                    "recorded in each row as `overrides`")
+    ap.add_argument("--env-set", "--set", dest="env_set", action="append", default=[], metavar="KEY=VALUE",
+                    help="NavigationConfig or GuidewireConfig override, as train.py's --env-set, e.g. "
+                    "solver_iterations=4 (repeatable); recorded in each row as `overrides`")
     ap.add_argument("--tag", default="", help="suffix of the output file names")
     ap.add_argument("--out", default="benchmarks")
     args = ap.parse_args(argv)
-    env_overrides = overrides.parse_overrides(
-        args.set, overrides.field_names(NavigationConfig, GuidewireConfig), flag="--set", what="env/wire")
+    env_overrides = parse_env_overrides(args.env_set)
 
     name = device_name()
+    head = {"device": name, "overrides": env_overrides}  # the first keys of every row
     out = Path(args.out)
     tree = default_arch()
     batches = [int(b) for b in args.batches.split(",")]
@@ -351,8 +350,7 @@ def main(argv=None):
         for sdf_mode in args.sdf.split(","):
             env = env_for(segments[0], sdf_mode)
             prof = stage_profile(env, batches[0])
-            rows.append({"device": name, "overrides": env_overrides, **_record(env, batches[0]),
-                         "seconds_per_call": prof})
+            rows.append({**head, **_record(env, batches[0]), "seconds_per_call": prof})
             print(json.dumps(rows[-1]), flush=True)
         out.mkdir(parents=True, exist_ok=True)
         (out / f"env_stages_{device_slug(name)}.json").write_text(json.dumps(rows, indent=1))
@@ -363,8 +361,7 @@ def main(argv=None):
         for sdf_mode in args.sdf.split(","):
             env = env_for(segments[0], sdf_mode)
             prof = trace_profile(env, batches[0], args.steps)
-            recs.append({"device": name, "overrides": env_overrides, **_record(env, batches[0]),
-                         "steps_per_call": args.steps,
+            recs.append({**head, **_record(env, batches[0]), "steps_per_call": args.steps,
                          "env_steps_per_s": batches[0] * args.steps / (prof.wall_us * 1e-6),
                          "kernels_per_physics_step": prof.kernels_per_call / (args.steps * env.substeps),
                          **prof.to_json()})
@@ -381,8 +378,7 @@ def main(argv=None):
 
     if args.stress_env_steps:
         env = env_for(segments[0], args.sdf.split(",")[0])
-        rec = {"device": name, "overrides": env_overrides,
-               **stress(env, batches[0], args.stress_env_steps, args.stress_chunk)}
+        rec = {**head, **stress(env, batches[0], args.stress_env_steps, args.stress_chunk)}
         print(json.dumps(rec), flush=True)
         records.append(rec)
         path = write(records, out, name, args.tag or "stress", args.stress_chunk)
@@ -397,8 +393,7 @@ def main(argv=None):
                     print(f"budget of {args.budget_s:.0f} s spent: skipping sdf={sdf_mode} segments={nseg} "
                           f"batch={batch}", flush=True)
                     continue
-                rec = {"device": name, "overrides": env_overrides,
-                       **bench_one(env, batch, args.steps, args.repeats)}
+                rec = {**head, **bench_one(env, batch, args.steps, args.repeats)}
                 records.append(rec)
                 print(json.dumps(rec), flush=True)
                 path = write(records, out, name, args.tag, args.steps)

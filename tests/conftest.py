@@ -59,12 +59,9 @@ def train_bank(experiment_script):
 def quick_preset_exact_lumen():
     """The quick experiment preset with the analytic SDF (the full preset's) instead of its 0.5 mm grid: for tests
     of held-out banks that check geometry, where building a grid per arch (~18 s each) would be all the cost."""
-    import dataclasses
-
     from endojax import evaluation as E
 
-    preset = E.experiment_preset(True)
-    return dataclasses.replace(preset, env_kw=tuple(kv for kv in preset.env_kw if kv[0] != "sdf"))
+    return E.with_env_overrides(E.experiment_preset(True), ["sdf=tree"])
 
 
 def pytest_configure(config):
