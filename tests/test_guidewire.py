@@ -211,4 +211,8 @@ def test_solver_settings_reach_the_compiled_model():
     assert m.opt.solver == mujoco.mjtSolver.mjSOL_CG
     assert (m.opt.iterations, m.opt.ls_iterations) == (5, 3)
     assert m.opt.tolerance == pytest.approx(1e-6)
-    assert compile_model(gw.GuidewireConfig(**SHORT)).opt.solver == mujoco.mjtSolver.mjSOL_NEWTON
+    default = compile_model(gw.GuidewireConfig(**SHORT))
+    assert default.opt.solver == mujoco.mjtSolver.mjSOL_NEWTON
+    refsafe_bit = mujoco.mjtDisableBit.mjDSBL_REFSAFE
+    assert not default.opt.disableflags & refsafe_bit and m.opt.disableflags == default.opt.disableflags
+    assert compile_model(gw.GuidewireConfig(**SHORT, refsafe=False)).opt.disableflags & refsafe_bit

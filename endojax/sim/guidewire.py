@@ -133,7 +133,11 @@ class GuidewireConfig:
       v_insert_max_mm_s: |insertion velocity| limit [mm/s]; omega_max_rad_s: |rotation rate| limit [rad/s].
     Wall contact (MuJoCo soft contact, written into each capsule's <pair>)
       friction: sliding friction coefficient mu (dimensionless).
-      solref: (time constant [s], damping ratio); MuJoCo clamps the time constant to >= 2 * timestep.
+      solref: (time constant [s], damping ratio); MuJoCo clamps the time constant to >= 2 * timestep unless
+        refsafe is False.
+      refsafe: MuJoCo's "refsafe" safety clamp of every soft constraint's time constant to >= 2 * timestep
+        (True, MuJoCo's default). False writes <flag refsafe="disable"/>, so that a larger timestep keeps the
+        wall as stiff as solref says (the clamp makes the contact stiffness fall as 1 / (2 timestep)^2).
       solimp: (dmin, dmax, width [mm], midpoint, power) impedance.
       margin_mm: contact margin [mm]: the constraint engages when the gap is below this.
       condim: contact dimensionality: 1 (frictionless) or 3 (sliding friction, pyramidal cone). The pyramid's
@@ -194,6 +198,7 @@ class GuidewireConfig:
     friction: float = 0.1
     solref: tuple[float, float] = (0.004, 1.0)
     solimp: tuple[float, float, float, float, float] = (0.99, 0.999, 0.01, 0.5, 2.0)
+    refsafe: bool = True
     margin_mm: float = 0.02
     condim: int = 3
     contact_samples: int = 5
@@ -419,7 +424,10 @@ def build_mjcf(config: GuidewireConfig, insertion_point: Sequence[float] = (0.0,
     w(f'  <option timestep="{c.timestep_s:.9g}" integrator="{c.integrator}" jacobian="dense" cone="pyramidal" '
       f'solver="{c.solver}" iterations="{c.solver_iterations}" ls_iterations="{c.ls_iterations}" '
       f'tolerance="{c.solver_tolerance:.9g}" '
-      f'gravity="{_f(c.gravity_mm_s2)}"/>')
+      f'gravity="{_f(c.gravity_mm_s2)}">')
+    if not c.refsafe:
+        w('    <flag refsafe="disable"/>')
+    w('  </option>')
     # userdata: each contact slot's point along its capsule from the last step (endojax.sim.contact)
     n_slots = ((c.n_body - 1) * c.body_contact_slots + c.n_tip * c.tip_contact_slots) if c.wall_contact else 0
     w(f'  <size memory="1M" nuserdata="{n_slots}"/>')
