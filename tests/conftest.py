@@ -84,10 +84,22 @@ def pytest_unconfigure(config):
         _SESSION_CACHE = None
 
 
-# Tests that share the session's QuickExperiments (one env, one compiled evaluator per rollout
-# program) run in one pytest-xdist worker; every other file is a unit of its own, so that its
-# module-scoped fixtures (an env, a trained policy) are built once.
-_SHARED_GROUPS = {"test_evaluation.py": "quick_experiments", "test_experiments_quick.py": "quick_experiments"}
+# Files whose tests share compiled programs run in one pytest-xdist worker, one after another, so that the
+# second finds the first's program in the session's compilation cache instead of compiling it at the same
+# time in the other worker: the session's QuickExperiments (one env, one compiled evaluator per rollout
+# program; test_target_population trains on its env), and the MJX physics of the arch and tube envs
+# (test_physics's levered-wire test steps test_navigation_env's arch env; test_image_obs wraps its tube env;
+# test_contact and test_physics run the same physics chunk). Every other file is a unit of its own, so that
+# its module-scoped fixtures (an env, a trained policy) are built once.
+_SHARED_GROUPS = {
+    "test_evaluation.py": "quick_experiments", "test_experiments_quick.py": "quick_experiments",
+    "test_target_population.py": "quick_experiments",
+    "test_navigation_env.py": "mjx_envs", "test_physics.py": "mjx_envs", "test_contact.py": "mjx_envs",
+    "test_image_obs.py": "mjx_envs",
+}
+# The two shared groups are the longest units (~10 and ~8 of the suite's ~40 CPU minutes in CI): handed out
+# first, one to each worker, they do not leave one worker running alone at the end.
+_FIRST_GROUPS = ("quick_experiments", "mjx_envs")
 
 
 def pytest_collection_modifyitems(config, items):
@@ -95,9 +107,9 @@ def pytest_collection_modifyitems(config, items):
         if item.get_closest_marker("xdist_group") is None:
             name = item.path.name
             item.add_marker(pytest.mark.xdist_group(_SHARED_GROUPS.get(name, name)))
-    # The shared group is the longest unit (~7 of the suite's ~28 CPU minutes): handed out first, it
-    # does not leave one worker running alone at the end. (A stable sort: file order is kept otherwise.)
-    items.sort(key=lambda item: item.path.name not in _SHARED_GROUPS)
+    # (a stable sort: file order is kept otherwise)
+    rank = {g: i for i, g in enumerate(_FIRST_GROUPS)}
+    items.sort(key=lambda item: rank.get(_SHARED_GROUPS.get(item.path.name), len(rank)))
 
 
 class QuickExperiments:

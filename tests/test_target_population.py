@@ -20,10 +20,9 @@ NAME = "NavigationEnv(test)"
 
 
 @pytest.fixture(scope="module")
-def quick():
-    preset = E.experiment_preset(True)
-    env = E.experiment_env(preset)
-    return env, preset.train_config("sac")
+def quick(quick_experiments):
+    """The quick experiment env of the session (tests/conftest.py: built once, with its 0.5 mm grid SDF)."""
+    return quick_experiments.env, quick_experiments.preset.train_config("sac")
 
 
 def _leaves(folder):
