@@ -365,7 +365,9 @@ def make_physics(config: gw.GuidewireConfig = gw.GuidewireConfig(), sdf_fn: Opti
     slot_bodies = np.zeros(0, dtype=int)
     force_rows = np.zeros((0, 1), dtype=int)
     if config.wall_contact:
-        d0 = mjx.collision(model, mjx.kinematics(model, mjx.make_data(model)))
+        # (chain_kinematics, not mjx.kinematics: the same positions, and eagerly 1.7 s instead of 5.7 s for a
+        # 10-segment wire on the 2-core CPU, paid by every env construction)
+        d0 = mjx.collision(model, chain_kinematics(model, mjx.make_data(model), config.joint))
         geom_pairs = np.asarray(d0._impl.contact.geom)
         proxy = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_GEOM, gw.PROXY_GEOM)
         if not (np.all(geom_pairs[:, 0] == proxy) and
