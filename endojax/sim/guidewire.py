@@ -137,7 +137,8 @@ class GuidewireConfig:
         refsafe is False.
       refsafe: MuJoCo's "refsafe" safety clamp of every soft constraint's time constant to >= 2 * timestep
         (True, MuJoCo's default). False writes <flag refsafe="disable"/>, so that a larger timestep keeps the
-        wall as stiff as solref says (the clamp makes the contact stiffness fall as 1 / (2 timestep)^2).
+        wall as stiff as solref says (the clamp makes the contact stiffness fall as 1 / (2 timestep)^2). Measured
+        unstable where the clamp would act: 10 ms steps with a 10 ms time constant (docs/physics.md, roofline).
       solimp: (dmin, dmax, width [mm], midpoint, power) impedance.
       margin_mm: contact margin [mm]: the constraint engages when the gap is below this.
       condim: contact dimensionality: 1 (frictionless) or 3 (sliding friction, pyramidal cone). The pyramid's
