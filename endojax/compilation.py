@@ -1,4 +1,4 @@
-"""XLA:CPU flags that endojax sets by default, before JAX's CPU backend starts.
+"""XLA:CPU flags that endojax sets by default, before JAX's CPU backend starts; one trace per env function.
 
 ``--xla_cpu_use_fusion_emitters=false``: XLA:CPU's MLIR fusion emitters (jaxlib 0.10's default)
 compile endojax's programs more slowly than the classic emitters, and run the NMPC's many small
@@ -17,6 +17,7 @@ no JAX), so a process that ran a JAX computation before importing endojax keeps 
 from __future__ import annotations
 
 import os
+import weakref
 from importlib import metadata
 
 # flag name -> value; each was measured on MEASURED_JAXLIB (see the module docstring).
@@ -48,3 +49,25 @@ def apply_cpu_defaults() -> None:
     new = xla_flags_with_defaults(old, _jaxlib_version(), os.environ.get(OPT_OUT))
     if new != old:
         os.environ["XLA_FLAGS"] = new
+
+
+def env_functions(env) -> tuple:
+    """``(jax.jit(env.reset), jax.jit(env.step))``, made once per env object and kept on it.
+
+    A jitted function is traced once per argument shapes, also where it is called inside other jitted
+    programs (XLA inlines the call: the same program). So the trainer's checks, its init, collection and
+    evaluation, a second trainer (DDPG beside SAC) and the evaluators of one env share one trace of its
+    reset and one of its step, instead of tracing MJX's step again in each (seconds each on CPU).
+    A copy of the env (``copy.copy``, e.g. ``NavigationEnv.with_target_ids``) gets its own: the kept pair
+    names the object it was made for.
+    """
+    import jax
+
+    cached = getattr(env, "_endojax_env_functions", None)
+    if cached is None or cached[0]() is not env:
+        cached = (weakref.ref(env), jax.jit(env.reset), jax.jit(env.step))
+        try:
+            object.__setattr__(env, "_endojax_env_functions", cached)
+        except (AttributeError, TypeError):  # (an env that takes no attributes: no sharing, same result)
+            pass
+    return cached[1], cached[2]

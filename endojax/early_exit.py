@@ -31,6 +31,10 @@ def scan_until_done(step: Callable[[Any, jax.Array], tuple[Any, Any]], init: Any
     """
     length, chunk = int(length), max(1, min(int(chunk), int(length)))
     n_chunks = math.ceil(length / chunk)
+    # One trace of `step` serves both the output shapes below and the scan: a jitted function is traced
+    # once per argument shapes (a plain `eval_shape(step)` traced it a second time: half of an evaluation
+    # rollout's ~27 s trace on the 2-core CPU). The nested jit is inlined by XLA: the same program.
+    step = jax.jit(step)
 
     def guarded(carry, t):  # the last chunk may run past `length`: those steps change nothing
         new, out = step(carry, t)
@@ -39,7 +43,7 @@ def scan_until_done(step: Callable[[Any, jax.Array], tuple[Any, Any]], init: Any
 
     body_step = step if length % chunk == 0 else guarded
 
-    out_shape = jax.eval_shape(lambda c: step(c, jnp.zeros((), jnp.int32))[1], init)
+    out_shape = jax.eval_shape(step, init, jnp.zeros((), jnp.int32))[1]
     bufs = jax.tree.map(lambda s: jnp.zeros((n_chunks * chunk,) + s.shape, s.dtype), out_shape)
 
     def body(loop):

@@ -46,6 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from endojax.agents.networks import ActorCriticNetworks, NetworkConfig, squashed_gaussian
+from endojax.compilation import env_functions
 from endojax.control import nmpc
 from endojax.control.refine import RefineCarry, init_carry, refine
 from endojax.early_exit import scan_until_done
@@ -236,8 +237,9 @@ def _build_program(env, spec: PolicySpec, ncfg: Optional[nmpc.NMPCConfig], block
                    record: bool):
     networks = ActorCriticNetworks(spec.network_config)
     limits = jnp.asarray(env.action_limits, jnp.float32)
-    metric_names = sorted(jax.eval_shape(env.reset, jax.random.PRNGKey(0)).metrics)
-    v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
+    env_reset, env_step = env_functions(env)  # (one trace of each, shared with the trainer's)
+    metric_names = sorted(jax.eval_shape(env_reset, jax.random.PRNGKey(0)).metrics)
+    v_reset, v_step = jax.vmap(env_reset), jax.vmap(env_step)
     d_min = float(env.config.d_min_mm)
     B = block
 

@@ -185,6 +185,36 @@ def test_ddpg_plain_mlp_with_burn_in_and_normalisation_runs():
     assert ev["return"].shape == (4,) and np.all(np.isfinite(ev["return"]))
 
 
+class _CountingToy(PointNavigation):
+    """PointNavigation counting the Python calls of reset and step (each is a trace under jit)."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls = {"reset": 0, "step": 0}
+
+    def reset(self, rng):
+        self.calls["reset"] += 1
+        return super().reset(rng)
+
+    def step(self, state, action):
+        self.calls["step"] += 1
+        return super().step(state, action)
+
+
+def test_the_env_is_traced_once_for_both_trainers_and_all_their_programs():
+    # An MJX env step is seconds of tracing: make_train's checks, init, the chunk's collection and the
+    # evaluation of a SAC and of a DDPG trainer on one env share one trace of reset and one of step
+    # (endojax.compilation.env_functions). Traced only, not compiled.
+    env = _CountingToy()
+    for algorithm in ("sac", "ddpg"):
+        trainer = make_train(env, train_preset("cpu-toy", algorithm=algorithm, num_envs=2, unroll_length=4,
+                                               unrolls_per_chunk=1, eval_episodes=2))
+        shape = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
+        trainer.chunk.trace(shape)
+        trainer.evaluate.trace(shape.agent.params, shape.obs_norm, 0)
+    assert env.calls == {"reset": 1, "step": 1}
+
+
 def test_bad_configs_and_envs_are_refused():
     with pytest.raises(ValueError, match="algorithm"):
         TrainConfig(algorithm="ppo")

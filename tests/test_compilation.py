@@ -33,3 +33,17 @@ def test_import_sets_the_flags_before_jax_starts_and_jax_runs():
     flags, value = out.stdout.split("\n")[:2]
     assert flags == C.xla_flags_with_defaults("", C._jaxlib_version())
     assert value == "6.0"
+
+
+def test_env_functions_are_kept_per_env_object_and_not_shared_by_a_copy():
+    import copy
+
+    from endojax.env.toy import PointNavigation
+
+    env = PointNavigation()
+    reset, step = C.env_functions(env)
+    assert C.env_functions(env) == (reset, step)  # the same jitted functions: one trace each
+    other = copy.copy(env)  # (copies the attribute too: with_target_ids' way of making a variant)
+    other_reset, other_step = C.env_functions(other)
+    assert other_reset is not reset and other_step is not step
+    assert C.env_functions(env) == (reset, step)

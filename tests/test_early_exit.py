@@ -49,3 +49,16 @@ def test_runs_to_the_limit_when_an_episode_never_ends():
     np.testing.assert_array_equal(carry[0], ref_carry[0])
     np.testing.assert_array_equal(out[0], ref_out[0])
     np.testing.assert_array_equal(out[1], np.arange(length))
+
+
+def test_step_is_traced_once():
+    # The output shapes and the scan share one trace of the step (an env step is seconds of tracing).
+    calls = []
+    step, init = _episodes([3, 5])
+
+    def counted(carry, t):
+        calls.append(t)
+        return step(carry, t)
+
+    jax.jit(lambda c: scan_until_done(counted, c, 12, lambda c: c[1], chunk=5)).trace(init)
+    assert len(calls) == 1

@@ -68,6 +68,7 @@ from flax import struct
 
 from endojax.agents import ddpg, normalization, replay, sac
 from endojax.agents.networks import ActorCriticNetworks, Carry, NetworkConfig
+from endojax.compilation import env_functions
 from endojax.early_exit import scan_until_done
 
 
@@ -399,7 +400,7 @@ def _where_tree(cond: jax.Array, a, b):
     return jax.tree.map(sel, a, b)
 
 
-def _check_env(env: Env) -> tuple[int, int]:
+def _check_env(env: Env, reset: Callable, step: Callable) -> tuple[int, int]:
     from brax.envs.wrappers import training as brax_training
 
     e = env
@@ -421,13 +422,13 @@ def _check_env(env: Env) -> tuple[int, int]:
             f"make_train: {type(env).__name__}.observation_size is {obs_size!r}; the agents "
             "need a flat observation vector (an int size)."
         )
-    s0 = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    s0 = jax.eval_shape(reset, jax.random.PRNGKey(0))
     if s0.obs.shape != (obs_size,):
         raise ValueError(
             f"make_train: {type(env).__name__}.reset gives obs of shape {s0.obs.shape}, "
             f"expected ({obs_size},) from observation_size."
         )
-    s1 = jax.eval_shape(env.step, s0, jax.ShapeDtypeStruct((act_size,), jnp.float32))
+    s1 = jax.eval_shape(step, s0, jax.ShapeDtypeStruct((act_size,), jnp.float32))
     t0, t1 = jax.tree.structure(s0), jax.tree.structure(s1)
     if t0 != t1:
         raise ValueError(
@@ -586,7 +587,10 @@ def _update_state_norm(obs_norm, obs, state_size: int):
 
 def make_train(env: Env, config: TrainConfig) -> Trainer:
     """Build the jitted training functions for `env` (see the module docstring)."""
-    obs_size, act_size = _check_env(env)
+    # Traced once per argument shapes (compilation.env_functions): these checks, `init`, the chunk's
+    # collection and the evaluation share one trace of the env's reset and step.
+    env_reset, env_step = env_functions(env)
+    obs_size, act_size = _check_env(env, env_reset, env_step)
     cfg = config
     image_shape, image_channels, image_norm, image_trunk = _image_setup(env, cfg, obs_size)
     net_cfg = cfg.network_config(obs_size, act_size, image_shape, image_channels, image_norm)
@@ -625,10 +629,10 @@ def make_train(env: Env, config: TrainConfig) -> Trainer:
         )
         algo = ddpg
 
-    v_reset = jax.vmap(env.reset)
-    v_step = jax.vmap(env.step)
+    v_reset = jax.vmap(env_reset)
+    v_step = jax.vmap(env_step)
     # Env metrics named like the trainer's own episode statistics are left to the trainer.
-    metric_names = sorted(set(jax.eval_shape(env.reset, jax.random.PRNGKey(0)).metrics)
+    metric_names = sorted(set(jax.eval_shape(env_reset, jax.random.PRNGKey(0)).metrics)
                           - {"return", "length", "episodes"})
 
     def norm_obs(obs_norm, obs):
@@ -787,11 +791,13 @@ def make_train(env: Env, config: TrainConfig) -> Trainer:
         lr = cfg.learning_rate_at(env_steps)
         do_update = env_steps >= cfg.learning_starts_env_steps
 
+        updates = jax.jit(run_updates)  # (one trace for the branch and for skip's shapes)
+
         def skip(agent, *_):
-            _, m = jax.eval_shape(run_updates, agent, buf, obs_norm, k_update, lr)
+            _, m = jax.eval_shape(updates, agent, buf, obs_norm, k_update, lr)
             return agent, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), m)
 
-        agent, upd = jax.lax.cond(do_update, run_updates, skip, state.agent, buf, obs_norm, k_update, lr)
+        agent, upd = jax.lax.cond(do_update, updates, skip, state.agent, buf, obs_norm, k_update, lr)
         new_state = state.replace(
             agent=agent,
             grad_steps=state.grad_steps + jnp.where(do_update, n_updates, 0).astype(jnp.int32),

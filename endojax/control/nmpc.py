@@ -1039,6 +1039,10 @@ def _run_newton(config, k: _Consts, d: _Data, u, mu, lo, hi, phase="all", carry=
         rho_up = jnp.where(g > 1e-4, jnp.minimum(rho * config.rho_growth, config.rho_max), rho)
         return (u, jnp.where(end, mu_up, mu), jnp.where(end, rho_up, rho), stat, u_keep, j_keep, roll), None
 
+    # Reverse mode through the scans saves only each iteration's carry and recomputes the iteration
+    # (jax.checkpoint): otherwise it stacks hundreds of intermediates per iteration, and the gradient
+    # program of even a reduced solve took 48 s instead of 28 s to compile on the 2-core CPU. The
+    # forward program is the same.
     xs = (jnp.asarray(eps_s, dtype), jnp.asarray(end_s))
     if phase in ("all", "open"):
         rho = jnp.full(mu.shape, config.rho_init, dtype)
@@ -1046,14 +1050,14 @@ def _run_newton(config, k: _Consts, d: _Data, u, mu, lo, hi, phase="all", carry=
         u_keep, j_keep = keep(u, g0[0], j0[0], u, jnp.asarray(jnp.inf, dtype), jnp.asarray(config.eps_mm_s, dtype))
         carry = (u, mu, rho, jnp.zeros((), dtype), u_keep, j_keep, tuple(a[0] for a in roll0))
         if n_open:
-            carry, _ = jax.lax.scan(functools.partial(body, opened=True), carry,
+            carry, _ = jax.lax.scan(jax.checkpoint(functools.partial(body, opened=True)), carry,
                                     jax.tree.map(lambda a: a[:n_open], xs), unroll=config.scan_unroll)
             u_p = project_fused(carry[0], lo, hi, kappa, config.eps_mm_s, d.r)
             carry = (u_p,) + carry[1:6] + (rollout_at(u_p),)
         if phase == "open":
             return carry
-    carry, _ = jax.lax.scan(functools.partial(body, opened=False), carry, jax.tree.map(lambda a: a[n_open:], xs),
-                            unroll=config.scan_unroll)
+    carry, _ = jax.lax.scan(jax.checkpoint(functools.partial(body, opened=False)), carry,
+                            jax.tree.map(lambda a: a[n_open:], xs), unroll=config.scan_unroll)
     return carry[0], carry[1], carry[3], carry[4]
 
 
@@ -1205,7 +1209,7 @@ def solve(
             return _newton_step(config, k, d, uu, mu_p, rho_p, eps, lo, hi, g_limit=g_lim)[0], None
 
         def polished(uu):
-            uu, _ = jax.lax.scan(polish, uu, None, length=int(config.polish_iterations))
+            uu, _ = jax.lax.scan(jax.checkpoint(polish), uu, None, length=int(config.polish_iterations))
             comps_p = _rollout_many(k, x0, uu[None, :, 0], uu[None, :, 1], d.gain)
             xx = jnp.stack([c[0] for c in comps_p], axis=-1)
             jj = jnp.sum(d.rw * (uu - u_rl) ** 2) + jnp.sum(d.sw * (xx[1:] - x_ref[1:]) ** 2)
