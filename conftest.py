@@ -2,6 +2,7 @@
 
 import os
 
+import endojax  # noqa: F401  (first: it sets JAX's constants handling before JAX is imported)
 import jax
 
 # Reuse compiled XLA programs across test runs on this machine (MJX steps take seconds to

@@ -8,8 +8,9 @@ The public API is importable from here (loaded on first use, so `import endojax`
 
     from endojax import make_arch, VesselTree, GuidewireConfig, NavigationEnv, make_train, load_policy, refine
 
-Importing endojax sets its XLA:CPU flag defaults in ``XLA_FLAGS`` (:mod:`endojax.compilation`; faster
-compiles on CPU; ``ENDOJAX_XLA_CPU_DEFAULTS=0`` leaves XLA's own).
+Importing endojax sets its XLA:CPU flag defaults in ``XLA_FLAGS`` and JAX's simplified handling of
+closed-over constants (:mod:`endojax.compilation`; faster compiles; ``ENDOJAX_XLA_CPU_DEFAULTS=0`` leaves
+XLA's and JAX's own). Import endojax before JAX for the second.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from endojax import compilation as _compilation
 __version__ = "0.1.0"
 
 _compilation.apply_cpu_defaults()  # before any JAX backend starts (XLA reads XLA_FLAGS once)
+_compilation.apply_jax_defaults()  # before JAX is imported (it reads its JAX_* variables then)
 
 _EXPORTS = {
     "VesselTree": "endojax.anatomy.vessel",

@@ -1,4 +1,4 @@
-"""XLA:CPU flags that endojax sets by default, before JAX's CPU backend starts; one trace per env function.
+"""Compile-time defaults endojax sets (XLA:CPU flags, JAX's constants handling); one trace per env function.
 
 ``--xla_cpu_use_fusion_emitters=false``: XLA:CPU's MLIR fusion emitters (jaxlib 0.10's default)
 compile endojax's programs more slowly than the classic emitters, and run the NMPC's many small
@@ -6,6 +6,15 @@ kernels more slowly, for the same results up to float rounding. Measured on the 
 (jaxlib 0.10.2, `benchmarks/raw/cpu_session13_2026-12-14/`): a 16-environment, 10-segment env scan
 compiled in 24.0 s instead of 29.3 s at the same speed; one fast NMPC solve took 1.56 ms instead of
 1.93 ms (median, `experiments/bench_nmpc.py`).
+
+``JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS=True`` (JAX's announced future handling of closed-over constants,
+opt-in in jax 0.10-0.11): arrays a traced function closes over (the anatomy's SDF grid, MJX's model
+arrays) become arguments of the compiled program instead of literals in it. The quick experiment env's
+0.5 mm grid (312 x 505 x 158 float32) made every trainer program 200 MB of MLIR; with the flag 0.55 MB,
+and the trainer's init compiled in 6.4 s instead of 9.3 s, its chunk in 21.4 s instead of 25.1 s, the same
+results and run time (2-core AMD EPYC, jax 0.10.2, session 33). JAX reads it when it is imported, so it is
+set only where the environment does not name it and only takes effect where endojax is imported first;
+``ENDOJAX_XLA_CPU_DEFAULTS=0`` leaves it unset too.
 
 XLA aborts the process on a flag it does not know, so the flag is added only for the jaxlib
 versions it was measured on (:data:`MEASURED_JAXLIB`), only where ``XLA_FLAGS`` does not name it
@@ -41,6 +50,17 @@ def xla_flags_with_defaults(xla_flags: str, jaxlib_version: str | None, opt_out:
     named = {tok.lstrip("-").split("=")[0] for tok in xla_flags.split()}
     extra = [f"--{k}={v}" for k, v in CPU_FLAGS.items() if k not in named]
     return " ".join([xla_flags.strip()] + extra).strip()
+
+
+JAX_ENV_DEFAULTS = {"JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS": "True"}  # read by JAX at import
+
+
+def apply_jax_defaults() -> None:
+    """Set each of :data:`JAX_ENV_DEFAULTS` in ``os.environ`` where it is unset (and not opted out)."""
+    if os.environ.get(OPT_OUT) == "0":
+        return
+    for name, value in JAX_ENV_DEFAULTS.items():
+        os.environ.setdefault(name, value)
 
 
 def apply_cpu_defaults() -> None:
