@@ -38,14 +38,15 @@ def test_import_sets_the_flags_before_jax_starts_and_jax_runs():
 def test_import_turns_on_jaxs_simplified_constants_unless_the_user_chose():
     # (its effect, measured in endojax.compilation's docstring: the quick env's SDF grid leaves the lowered
     # trainer programs, 200 MB -> 0.55 MB of MLIR)
-    code = "import endojax, jax; print(jax.config.jax_use_simplified_jaxpr_constants)"
-    base = {k: v for k, v in os.environ.items() if k not in ("JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS", C.OPT_OUT)}
-    for extra, flag in (({}, "True"), ({"JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS": "False"}, "False"),
-                        ({C.OPT_OUT: "0"}, "False")):
+    code = ("import endojax, jax; "
+            "print(jax.config.jax_use_simplified_jaxpr_constants, jax.config.jax_embedded_constants_max_bytes)")
+    base = {k: v for k, v in os.environ.items() if k not in (*C.JAX_ENV_DEFAULTS, C.OPT_OUT)}
+    for extra, want in (({}, "True 1048576"), ({"JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS": "False"}, "False 1048576"),
+                        ({"JAX_EMBEDDED_CONSTANTS_MAX_BYTES": "64"}, "True 64"), ({C.OPT_OUT: "0"}, "False 32")):
         out = subprocess.run([sys.executable, "-c", code], env={**base, **extra}, capture_output=True, text=True,
                              timeout=120)
         assert out.returncode == 0, out.stderr[-2000:]
-        assert out.stdout.strip() == flag, extra
+        assert out.stdout.strip() == want, extra
     # the test session runs with it too (the repository's conftest.py imports endojax before JAX)
     import jax
 
