@@ -12,13 +12,15 @@ opt-in in jax 0.10-0.11): arrays a traced function closes over (the anatomy's SD
 arrays) become arguments of the compiled program instead of literals in it. The quick experiment env's
 0.5 mm grid (312 x 505 x 158 float32) made every trainer program 200 MB of MLIR; with the flag 0.55 MB,
 and the trainer's init compiled in 6.4 s instead of 9.3 s, its chunk in 21.4 s instead of 25.1 s, the same
-results and run time (2-core AMD EPYC, jax 0.10.2, session 33); on an H200 the 32768-env step compiled in 45 s
-instead of 55 s at the same 42.0k env steps/s. Its hoisting threshold, ``JAX_EMBEDDED_CONSTANTS_MAX_BYTES``
+results and run time (2-core AMD EPYC, jax 0.10.2, session 33); on an H200 (32-byte threshold) the 32768-env
+step compiled in 45 s instead of 55 s at the same 42.0k env steps/s, and a whole one-chunk GPU training command
+took the same 269-270 s (`benchmarks/compile_session33_nvidia-h200.md`). Its hoisting threshold, ``JAX_EMBEDDED_CONSTANTS_MAX_BYTES``
 (JAX's default 32 bytes), is raised to 1 MiB: hoisting the NMPC's small constant matrices too made a fast
 CPU solve ~15% slower (min 1.18-1.20 ms against 0.99-1.05 ms); at 1 MiB it is 1.03-1.09 ms, within the
 noise of the unhoisted one, while the grid is still an argument (0.60 MB of MLIR). JAX reads both when it is
 imported, so each is set only where the environment does not name it and only takes effect where endojax
-is imported first; ``ENDOJAX_XLA_CPU_DEFAULTS=0`` leaves them unset too.
+is imported first (`experiments/train.py` and the test suite do; the `bench_*` scripts import JAX first and
+keep JAX's own, as their recorded figures did); ``ENDOJAX_XLA_CPU_DEFAULTS=0`` leaves them unset too.
 
 XLA aborts the process on a flag it does not know, so the flag is added only for the jaxlib
 versions it was measured on (:data:`MEASURED_JAXLIB`), only where ``XLA_FLAGS`` does not name it
