@@ -758,6 +758,7 @@ def make_train(env: Env, config: TrainConfig) -> Trainer:
         return col, shard(seq), stats
 
     # --- updates --------------------------------------------------------------------
+    @jax.jit  # (traced once for the chunk's cond branch, its skip branch's shapes and update_only)
     def run_updates(agent, replay_state, obs_norm, key, learning_rate):
         def one(agent, k):
             k_sample, k_update = jax.random.split(k)
@@ -791,13 +792,11 @@ def make_train(env: Env, config: TrainConfig) -> Trainer:
         lr = cfg.learning_rate_at(env_steps)
         do_update = env_steps >= cfg.learning_starts_env_steps
 
-        updates = jax.jit(run_updates)  # (one trace for the branch and for skip's shapes)
-
         def skip(agent, *_):
-            _, m = jax.eval_shape(updates, agent, buf, obs_norm, k_update, lr)
+            _, m = jax.eval_shape(run_updates, agent, buf, obs_norm, k_update, lr)
             return agent, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), m)
 
-        agent, upd = jax.lax.cond(do_update, updates, skip, state.agent, buf, obs_norm, k_update, lr)
+        agent, upd = jax.lax.cond(do_update, run_updates, skip, state.agent, buf, obs_norm, k_update, lr)
         new_state = state.replace(
             agent=agent,
             grad_steps=state.grad_steps + jnp.where(do_update, n_updates, 0).astype(jnp.int32),
