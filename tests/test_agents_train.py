@@ -112,13 +112,15 @@ def test_best_policy_is_kept_across_resumes_and_scored_on_held_out_episodes(toy,
 
     env, config, trainer = toy
     e1 = config.eval_every_chunks * config.env_steps_per_chunk
-    a = train(env, config, tmp_path / "a", total_env_steps=2 * e1, progress=False, trainer=trainer)
+    # Three evaluations: the first two can tie (0.28 and 0.28 on a 2-core AMD EPYC, session 34: learning has barely
+    # started at 2 e1), the third is clearly better there (0.44), so the last is the best.
+    a = train(env, config, tmp_path / "a", total_env_steps=3 * e1, progress=False, trainer=trainer)
     evals = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
     evals = [r for r in evals if r["kind"] == "eval"]
-    assert evals[1]["success_rate"] > evals[0]["success_rate"]  # (so the second is the best)
+    assert len(evals) == 3 and evals[-1]["success_rate"] > max(r["success_rate"] for r in evals[:-1])
     kept = json.loads((tmp_path / "a" / "best_policy" / "best.json").read_text())
-    assert kept["env_steps"] == 2 * e1 and a.summary["best"]["is_final"]
-    assert {k: kept[k] for k in evals[1]} == evals[1]
+    assert kept["env_steps"] == 3 * e1 and a.summary["best"]["is_final"]
+    assert {k: kept[k] for k in evals[-1]} == evals[-1]
     load_policy(tmp_path / "a" / "best_policy")
     # a fresh run ignores a best policy left in its folder
     best_a = tmp_path / "a" / "best_policy"
