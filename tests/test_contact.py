@@ -240,6 +240,57 @@ def test_full_speed_around_a_bend_stays_inside():
     assert np.all(np.asarray(bent_tube_sdf(jnp.asarray(pts), BEND)) < 0.0)
 
 
+# The same wire and model with endojax.sim.newton's fixed-work solver (8 Newton steps, exact line searches).
+FIXED = physics.make_physics(dataclasses.replace(CFG, solver="NewtonFixed", solver_iterations=8))
+
+
+@jax.jit
+def _chunk_fixed(m, d, ctrl, prm):
+    return FIXED.substeps(m, d, ctrl, CHUNK, sdf_fn=lambda p: bent_tube_sdf(p, prm))
+
+
+def test_fixed_newton_solver_follows_mujocos_solver_round_a_bend():
+    """Pushed and turned into the bend, the wire under the fixed-work solver stays on MuJoCo's trajectory.
+
+    Measured on the 2-core AMD EPYC (session 34), 400 steps from 5 mm inserted: qpos within 7.6e-6 of MJX's Newton
+    solver run to convergence (100 iterations, tolerance 0), as close as MJX's default 8 iterations got; with 4
+    fixed steps 0.03. The bound 1e-3 leaves room for float32 drift over the run, not for a wrong solve.
+    """
+    m = FLEXIBLE
+    ctrl = jnp.array([CFG.v_insert_max_mm_s, 1.0])
+    d_mjx = d_fix = PHYS.init(m, inserted_mm=5.0)
+    assert FIXED.model.opt.iterations == PHYS.model.opt.iterations  # the same MJCF (solver="Newton" in both)
+    contacts = 0
+    for _ in range(8):
+        d_mjx, st_mjx = _chunk(m, d_mjx, ctrl, BEND)
+        d_fix, st_fix = _chunk_fixed(m, d_fix, ctrl, BEND)
+        assert bool(st_fix.ok) and bool(st_mjx.ok)
+        np.testing.assert_allclose(np.asarray(d_fix.qpos), np.asarray(d_mjx.qpos), atol=1e-3)
+        contacts += int(jnp.sum(d_fix._impl.efc_force > 0))
+        # contact rows push, never pull
+        assert float(jnp.min(d_fix._impl.efc_force)) >= 0.0
+    assert contacts > 0  # the wall was in play
+    assert float(st_fix.penetration_max_mm) == pytest.approx(float(st_mjx.penetration_max_mm), abs=1e-3)
+
+
+def test_fixed_newton_solver_refuses_what_it_does_not_solve():
+    import mujoco
+    from mujoco import mjx
+
+    from endojax.sim import newton
+
+    with pytest.raises(ValueError, match="NewtonFixed"):
+        dataclasses.replace(CFG, solver="newton").validate()
+    xml = ('<mujoco><option cone="{}"/><worldbody><geom type="plane" size="1 1 1"/><body pos="0 0 0.05">'
+           '<geom type="sphere" size="0.1"/><joint name="h" type="hinge" frictionloss="{}"/></body></worldbody>'
+           '</mujoco>')
+    for cone, floss, what in (("elliptic", 0, "cone"), ("pyramidal", 1, "1 friction-loss rows")):
+        mm = mjx.put_model(mujoco.MjModel.from_xml_string(xml.format(cone, floss)))
+        dd = mjx.make_data(mm)  # (nf and the cone are static: no forward pass needed)
+        with pytest.raises(ValueError, match=what):
+            newton.solve(mm, dd, 2)
+
+
 @pytest.mark.parametrize("direction", [+1.0, -1.0])
 def test_friction_slows_sliding_against_the_drive(direction):
     """The J-tip pressed straight in a 2 mm tube loads the wall; a force-limited drive slides the wire.

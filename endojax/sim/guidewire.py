@@ -125,7 +125,10 @@ class GuidewireConfig:
       insert_force_max_un: force limit of the insertion drive [uN] (2e6 uN = 2 N);
       rotate_torque_max_un_mm: torque limit of the rotation drive [uN mm] (1e6 uN mm = 1 mN m).
       solver: MuJoCo's constraint solver, "Newton" (default: a Cholesky of the nv x nv Hessian per iteration) or
-        "CG" (conjugate gradients preconditioned by the factorised mass matrix: no factorisation per iteration).
+        "CG" (conjugate gradients preconditioned by the factorised mass matrix: no factorisation per iteration);
+        or "NewtonFixed": ``endojax.sim.newton``, exactly solver_iterations Newton steps with exact line searches
+        and no early stop (no while loops in the batched step; the MJCF says "Newton", ls_iterations and
+        solver_tolerance are unused).
       solver_iterations / ls_iterations: constraint solver iterations and line-search iterations (upper bounds:
         the solver stops early once every environment of a batch has converged to solver_tolerance).
       solver_tolerance: MuJoCo's relative cost-improvement tolerance for that early stop (dimensionless).
@@ -269,8 +272,8 @@ class GuidewireConfig:
         if self.condim == 3 and not self.friction >= MIN_FRICTION:
             bad("friction", self.friction, f"condim 3 needs friction >= {MIN_FRICTION} (see the condim docstring); "
                 "use condim=1 for a frictionless wall")
-        if self.solver not in ("Newton", "CG"):
-            bad("solver", self.solver, 'use "Newton" or "CG"')
+        if self.solver not in ("Newton", "CG", "NewtonFixed"):
+            bad("solver", self.solver, 'use "Newton", "CG" or "NewtonFixed"')
         if not self.solver_tolerance >= 0:
             bad("solver_tolerance", self.solver_tolerance, "must be >= 0")
         if self.solver_iterations < 1 or self.ls_iterations < 1:
@@ -422,8 +425,9 @@ def build_mjcf(config: GuidewireConfig, insertion_point: Sequence[float] = (0.0,
     w = out.append
     w(f'<mujoco model="guidewire_{n}seg_{c.joint}">')
     w('  <compiler angle="radian" autolimits="true"/>')
+    solver = "Newton" if c.solver == "NewtonFixed" else c.solver  # (NewtonFixed is endojax's, not MuJoCo's)
     w(f'  <option timestep="{c.timestep_s:.9g}" integrator="{c.integrator}" jacobian="dense" cone="pyramidal" '
-      f'solver="{c.solver}" iterations="{c.solver_iterations}" ls_iterations="{c.ls_iterations}" '
+      f'solver="{solver}" iterations="{c.solver_iterations}" ls_iterations="{c.ls_iterations}" '
       f'tolerance="{c.solver_tolerance:.9g}" '
       f'gravity="{_f(c.gravity_mm_s2)}">')
     if not c.refsafe:

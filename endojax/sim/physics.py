@@ -31,6 +31,7 @@ from mujoco import mjx
 
 from endojax.sim import contact as contact_lib
 from endojax.sim import guidewire as gw
+from endojax.sim import newton
 
 SdfFn = contact_lib.SdfFn
 
@@ -257,7 +258,7 @@ def _no_eulerdamp(m: mjx.Model) -> mjx.Model:
     return m.tree_replace({"opt.disableflags": m.opt.disableflags | mjx.DisableBit.EULERDAMP})
 
 
-def _implicit_solve(m: mjx.Model, d: mjx.Data, integrator: str) -> mjx.Data:
+def _implicit_solve(m: mjx.Model, d: mjx.Data, integrator: str, fixed_iterations: int = 0) -> mjx.Data:
     """Solve the constraints with the mass matrix of the implicit velocity update, ``M - dt * dF/dv``.
 
     MuJoCo's constraint solver predicts the step with ``M`` alone and treats damping and velocity-actuator gains
@@ -266,6 +267,8 @@ def _implicit_solve(m: mjx.Model, d: mjx.Data, integrator: str) -> mjx.Data:
     ``dt kv / m``), so the solver's prediction overshoots and its contact forces are wrong, which blows up at a
     wall. Solving with ``M - dt dF/dv`` (the matrix the integrator uses) makes the solver's predicted
     step the actual step; the integrator is then a plain semi-implicit Euler advance (``_no_eulerdamp``).
+
+    ``fixed_iterations > 0``: ``endojax.sim.newton.solve`` with that many Newton steps instead of ``mjx.solve``.
     """
     if integrator == "implicitfast":
         qderiv = mjx.deriv_smooth_vel(m, d)
@@ -277,7 +280,7 @@ def _implicit_solve(m: mjx.Model, d: mjx.Data, integrator: str) -> mjx.Data:
     d = d.replace(qacc_smooth=qacc_smooth)
     if d._impl.efc_J.size == 0:
         return d.replace(qacc=qacc_smooth)
-    d = mjx.solve(m, d)
+    d = newton.solve(m, d, fixed_iterations) if fixed_iterations > 0 else mjx.solve(m, d)
     return mjx.sensor_acc(m, d)
 
 
@@ -364,6 +367,7 @@ def make_physics(config: gw.GuidewireConfig = gw.GuidewireConfig(), sdf_fn: Opti
     layout = contact_lib.SlotLayout(*(np.zeros(0, dtype=int),) * 5)
     slot_bodies = np.zeros(0, dtype=int)
     force_rows = np.zeros((0, 1), dtype=int)
+    fixed_iterations = config.solver_iterations if config.solver == "NewtonFixed" else 0
     if config.wall_contact:
         # (chain_kinematics, not mjx.kinematics: the same positions, and eagerly 1.7 s instead of 5.7 s for a
         # 10-segment wire on the 2-core CPU, paid by every env construction)
@@ -474,7 +478,7 @@ def make_physics(config: gw.GuidewireConfig = gw.GuidewireConfig(), sdf_fn: Opti
             d = d.replace(qfrc_smooth=d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator + qfrc_applied)
         # Constraint solve against the implicit integrator's mass matrix (see _implicit_solve), then advance.
         with jax.named_scope("physics/solve"):
-            d = _implicit_solve(m, d, config.integrator)
+            d = _implicit_solve(m, d, config.integrator, fixed_iterations)
         with jax.named_scope("physics/integrate"):
             d = mjx.euler(_no_eulerdamp(m), d)
             if hold:  # beyond its force limit the wire slips in the drive: the reference stays near the wire

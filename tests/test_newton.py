@@ -1,0 +1,66 @@
+"""The fixed-work Newton solver's exact line search (`endojax.sim.newton.exact_step`) against a dense grid.
+
+The whole solver against MJX's, on a wire pushed round a bend, is in tests/test_contact.py (it shares that
+file's compiled physics).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from endojax.sim import newton
+
+
+def _line_cost(alpha, jar, jv, d_efc, eq, g0, c0):
+    """The cost along the search direction, up to a constant, at step lengths alpha (n,) (numpy, float64)."""
+    r = jar[None, :] + alpha[:, None] * jv[None, :]
+    act = eq[None, :] | (r < 0.0)
+    return g0 * alpha + 0.5 * c0 * alpha**2 + 0.5 * np.sum(np.where(act, d_efc * r * r, 0.0), axis=1)
+
+
+def _instances(n, nefc, seed):
+    rng = np.random.default_rng(seed)
+    for i in range(n):
+        jar = rng.normal(size=nefc) * rng.choice([0.1, 1.0, 10.0])
+        jv = rng.normal(size=nefc)
+        jv[rng.random(nefc) < 0.2] = 0.0  # rows the direction does not move
+        d_efc = 10.0 ** rng.uniform(-2, 3, size=nefc)
+        eq = rng.random(nefc) < (0.2 if i % 2 else 0.0)
+        c0 = 10.0 ** rng.uniform(-2, 1)
+        g0 = -abs(rng.normal()) * 10.0 if i % 5 else abs(rng.normal())  # a few ascent directions
+        yield jar, jv, d_efc, eq, g0, c0
+
+
+def test_exact_step_minimises_the_piecewise_quadratic_along_the_line():
+    step = jax.jit(newton.exact_step)
+    grid = np.concatenate([np.linspace(0.0, 1.0, 20001), np.linspace(1.0, 50.0, 20001)])
+    n_interior = 0
+    for jar, jv, d_efc, eq, g0, c0 in _instances(60, 12, 0):
+        with jax.enable_x64():
+            alpha = float(step(jnp.asarray(jar), jnp.asarray(jv), jnp.asarray(d_efc), jnp.asarray(eq),
+                               jnp.float64(g0), jnp.float64(c0)))
+        f = _line_cost(grid, jar, jv, d_efc, eq, g0, c0)
+        f_alpha = _line_cost(np.array([alpha]), jar, jv, d_efc, eq, g0, c0)[0]
+        # no grid point is lower (up to the grid's resolution: the cost is C1, so a grid point near the
+        # minimiser is within O(h^2) of it)
+        scale = max(1.0, abs(f.min()))
+        assert f_alpha <= f.min() + 1e-6 * scale, (alpha, grid[np.argmin(f)])
+        assert alpha >= 0.0
+        if g0 > 0 and not np.any(eq) and np.all(np.where(jar < 0, jv * jar, 0.0) >= 0):
+            assert alpha == 0.0  # the start's slope is positive: no descent along s
+        n_interior += alpha > 0.0
+    assert n_interior >= 30  # (35 of the 60 with this seed: the rest start at a minimum or ascend)
+
+
+def test_exact_step_is_one_newton_step_for_a_fixed_active_set():
+    # All rows active at 0 and staying active: the line is one quadratic, minimised at -f'(0) / f''.
+    jar = np.array([-1.0, -2.0, -0.5])
+    jv = np.array([-0.1, 0.2, -0.3])  # row 1 reaches 0 at alpha = 10, far beyond the minimiser
+    d_efc = np.array([1.0, 2.0, 3.0])
+    g0, c0 = -4.0, 2.0
+    slope0 = g0 + np.sum(d_efc * jv * jar)
+    curv = c0 + np.sum(d_efc * jv * jv)
+    alpha = float(newton.exact_step(jnp.asarray(jar), jnp.asarray(jv), jnp.asarray(d_efc), jnp.zeros(3, bool),
+                                    jnp.asarray(g0), jnp.asarray(c0)))
+    assert 0.0 < -slope0 / curv < 10.0
+    np.testing.assert_allclose(alpha, -slope0 / curv, rtol=1e-6)
