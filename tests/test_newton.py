@@ -64,3 +64,21 @@ def test_exact_step_is_one_newton_step_for_a_fixed_active_set():
                                     jnp.asarray(g0), jnp.asarray(c0)))
     assert 0.0 < -slope0 / curv < 10.0
     np.testing.assert_allclose(alpha, -slope0 / curv, rtol=1e-6)
+
+
+def test_every_matrix_product_of_the_solve_is_traced_at_full_precision():
+    # GPUs default to TF32 for float32 products. In TF32 the residuals J a - aref misplace the rows' switches: on an
+    # H200 a fifth of the env steps failed (session 34). The lowered solve must ask for HIGHEST on every dot.
+    import mujoco
+    from mujoco import mjx
+
+    xml = ('<mujoco><option cone="pyramidal"/><worldbody><geom type="plane" size="1 1 1"/><body pos="0 0 0.05">'
+           '<freejoint/><geom type="sphere" size="0.1"/></body></worldbody></mujoco>')
+    m = mjx.put_model(mujoco.MjModel.from_xml_string(xml))
+    d = mjx.make_data(m)
+    assert d._impl.efc_J.shape[0] > 0  # the sphere-plane pair's pyramid rows
+    text = jax.jit(lambda d: newton.solve(m, d, 2)).lower(d).as_text()
+    dots = [line for line in text.splitlines() if "dot_general" in line]
+    assert dots
+    low = [line.strip()[:160] for line in dots if "precision = [HIGHEST, HIGHEST]" not in line]
+    assert not low, f"{len(low)} of {len(dots)} products below full precision, e.g. {low[0]}"

@@ -128,7 +128,8 @@ class GuidewireConfig:
         "CG" (conjugate gradients preconditioned by the factorised mass matrix: no factorisation per iteration);
         or "NewtonFixed": ``endojax.sim.newton``, exactly solver_iterations Newton steps with exact line searches
         and no early stop (no while loops in the batched step; the MJCF says "Newton", ls_iterations and
-        solver_tolerance are unused).
+        solver_tolerance are unused). On an H200 at 32768 envs 6 steps ran 1.17x MJX's 8 / 8 at its failure rate;
+        slower on the CPU (docs/physics.md).
       solver_iterations / ls_iterations: constraint solver iterations and line-search iterations (upper bounds:
         the solver stops early once every environment of a batch has converged to solver_tolerance).
       solver_tolerance: MuJoCo's relative cost-improvement tolerance for that early stop (dimensionless).
