@@ -49,7 +49,7 @@ def test_exact_step_minimises_the_piecewise_quadratic_along_the_line():
         if g0 > 0 and not np.any(eq) and np.all(np.where(jar < 0, jv * jar, 0.0) >= 0):
             assert alpha == 0.0  # the start's slope is positive: no descent along s
         n_interior += alpha > 0.0
-    assert n_interior >= 30  # (35 of the 60 with this seed: the rest start at a minimum or ascend)
+    assert n_interior >= 30  # the case the line search is for is exercised (35 of the 60 with this seed)
 
 
 def test_exact_step_is_one_newton_step_for_a_fixed_active_set():

@@ -77,18 +77,19 @@ def exact_step(jar, jv, d_efc, eq, g0, c0):
 
 
 def solve(m: mjx.Model, d: mjx.Data, iterations: int) -> mjx.Data:
-    # Full float32 products: in TF32 (JAX's GPU default) the residuals J a - aref misplace the rows' switches, and on
-    # an H200 a fifth of the env steps failed (session 34).
+    """``mjx.solve`` with ``iterations`` Newton steps and exact line searches (module docstring).
+
+    Uses ``d._impl.M`` (dense; for the guidewire the implicit update's matrix, see ``physics._implicit_solve``),
+    ``d.qfrc_smooth``, ``d.qacc_smooth``, ``d.qacc_warmstart`` and the ``efc_`` rows. One environment; ``vmap`` it.
+    Every product is traced at full float32 precision.
+    """
+    # In TF32 (JAX's GPU default) the residuals J a - aref misplace the rows' switches and the Hessian loses
+    # definiteness: on an H200 a fifth of the env steps went non-finite (session 34).
     with jax.default_matmul_precision("highest"):
         return _solve(m, d, iterations)
 
 
 def _solve(m: mjx.Model, d: mjx.Data, iterations: int) -> mjx.Data:
-    """``mjx.solve`` with ``iterations`` Newton steps and exact line searches (module docstring).
-
-    Uses ``d._impl.M`` (dense; for the guidewire the implicit update's matrix, see ``physics._implicit_solve``),
-    ``d.qfrc_smooth``, ``d.qacc_smooth``, ``d.qacc_warmstart`` and the ``efc_`` rows. One environment; ``vmap`` it.
-    """
     if m.opt.cone != mjx.ConeType.PYRAMIDAL or int(d._impl.nf) != 0:
         raise ValueError(f"endojax.sim.newton solves pyramidal cones without friction-loss rows; this model has "
                          f"cone {m.opt.cone} and {int(d._impl.nf)} friction-loss rows")
