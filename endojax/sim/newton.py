@@ -30,14 +30,6 @@ import jax.numpy as jnp
 from mujoco import mjx
 
 
-def _cost(mass, qfrc_smooth, qacc_smooth, jac, d_efc, aref, eq, a):
-    """f(a) (see the module docstring) for one environment."""
-    jar = jac @ a - aref
-    act = eq | (jar < 0.0)
-    da = a - qacc_smooth
-    return 0.5 * da @ (mass @ da) + 0.5 * jnp.sum(jnp.where(act, d_efc * jar * jar, 0.0))
-
-
 def exact_step(jar, jv, d_efc, eq, g0, c0):
     """The step length alpha >= 0 minimising the cost along a search direction.
 
@@ -95,29 +87,35 @@ def _solve(m: mjx.Model, d: mjx.Data, iterations: int) -> mjx.Data:
                          f"cone {m.opt.cone} and {int(d._impl.nf)} friction-loss rows")
     impl = d._impl
     jac, d_efc, aref = impl.efc_J, impl.efc_D, impl.efc_aref
-    nefc = jac.shape[0]
-    eq = jnp.arange(nefc) < int(impl.ne)
+    eq = jnp.arange(jac.shape[0]) < int(impl.ne)
     mass = impl.M
     qs, fs = d.qacc_smooth, d.qfrc_smooth
-    cost = lambda a: _cost(mass, fs, qs, jac, d_efc, aref, eq, a)
+
+    def rows(a):  # (nefc,) residuals J a - aref and the rows that push there
+        jar = jac @ a - aref
+        return jar, eq | (jar < 0.0)
+
+    def cost(a):  # f(a), the module docstring's
+        jar, act = rows(a)
+        da = a - qs
+        return 0.5 * da @ (mass @ da) + 0.5 * jnp.sum(jnp.where(act, d_efc * jar * jar, 0.0))
+
     a = qs
     if not int(m.opt.disableflags) & int(mjx.DisableBit.WARMSTART):
         a = jnp.where(cost(d.qacc_warmstart) < cost(qs), d.qacc_warmstart, qs)
 
     def body(a, _):
-        jar = jac @ a - aref
-        act = eq | (jar < 0.0)
+        jar, act = rows(a)
         w = jnp.where(act, d_efc, 0.0)
-        grad = mass @ a - fs + jac.T @ (w * jar)
-        hess = mass + (jac.T * w) @ jac
+        gauss = mass @ a - fs  # the Gauss term's gradient
+        grad = gauss + jac.T @ (w * jar)
         # (H is symmetric up to rounding and the factorisation reads one triangle: no symmetrising pass)
-        chol = jax.lax.linalg.cholesky(hess, symmetrize_input=False)
+        chol = jax.lax.linalg.cholesky(mass + (jac.T * w) @ jac, symmetrize_input=False)
         s = -jax.scipy.linalg.cho_solve((chol, True), grad)
-        ms = mass @ s
-        alpha = exact_step(jar, jac @ s, d_efc, eq, s @ (mass @ a - fs), s @ ms)
+        alpha = exact_step(jar, jac @ s, d_efc, eq, s @ gauss, s @ (mass @ s))
         return a + alpha * s, None
 
     a, _ = jax.lax.scan(body, a, None, length=int(iterations))
-    jar = jac @ a - aref
-    force = jnp.where(eq | (jar < 0.0), -d_efc * jar, 0.0)
+    jar, act = rows(a)
+    force = jnp.where(act, -d_efc * jar, 0.0)
     return d.tree_replace({"qacc": a, "qfrc_constraint": jac.T @ force, "_impl.efc_force": force})
