@@ -1,14 +1,18 @@
-"""The fixed-work Newton solver's exact line search (`endojax.sim.newton.exact_step`) against a dense grid.
+"""The fixed-work Newton solver's exact line search (`endojax.sim.newton.exact_step`) against a dense grid, and its
+Pallas kernel (`endojax.sim.newton_pallas`, run by Pallas's interpreter on the CPU) against its XLA iterations.
 
 The whole solver against MJX's, on a wire pushed round a bend, is in tests/test_contact.py (it shares that
 file's compiled physics).
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
-from endojax.sim import newton
+from endojax.sim import newton, newton_pallas
 
 
 def _line_cost(alpha, jar, jv, d_efc, eq, g0, c0):
@@ -66,18 +70,66 @@ def test_exact_step_is_one_newton_step_for_a_fixed_active_set():
     np.testing.assert_allclose(alpha, -slope0 / curv, rtol=1e-6)
 
 
-def test_every_matrix_product_of_the_solve_is_traced_at_full_precision():
-    # GPUs default to TF32 for float32 products. In TF32 the residuals J a - aref misplace the rows' switches: on an
-    # H200 a fifth of the env steps failed (session 34). The lowered solve must ask for HIGHEST on every dot.
+def _problems(batch, nv, nefc, seed):
+    """Random solve inputs (float32): SPD mass (batch, nv, nv), Jacobians (batch, nefc, nv), D, aref, qfrc, start."""
+    rng = np.random.default_rng(seed)
+    a = rng.normal(size=(batch, nv, nv))
+    mass = a @ a.transpose(0, 2, 1) / nv + np.eye(nv)
+    jac = rng.normal(size=(batch, nefc, nv))
+    d_efc = 10.0 ** rng.uniform(-1, 1, size=(batch, nefc))
+    aref = rng.normal(size=(batch, nefc)) * 3.0
+    fs, a0 = rng.normal(size=(batch, nv)), rng.normal(size=(batch, nv))
+    return [jnp.asarray(x, jnp.float32) for x in (mass, jac, d_efc, aref, fs, a0)]
+
+
+# the 10-segment wire's size (nv 29, nefc 57), a row count one short of a power of two (the kernel's padding then
+# is the single empty row that stands for the line search's start), one at it (padded to twice), a tiny problem
+@pytest.mark.parametrize("nv,nefc,ne", [(29, 57, 1), (20, 63, 0), (16, 64, 3), (3, 5, 2)])
+def test_pallas_kernel_takes_the_same_newton_steps(nv, nefc, ne):
+    x = _problems(6, nv, nefc, seed=nefc)
+    with jax.default_matmul_precision("highest"):
+        want = jax.jit(jax.vmap(lambda m, j, d, r, f, a: newton.iterate(m, j, d, r, ne, f, a, 5)))(*x)
+        got = jax.jit(jax.vmap(lambda m, j, d, r, f, a: newton_pallas.iterate(m, j, d, r, ne, f, a, 5)))(*x)
+    want, got = np.asarray(want), np.asarray(got)
+    moved = np.abs(want - np.asarray(x[5])).max()
+    assert moved > 0.1  # the iterations did something
+    np.testing.assert_allclose(got, want, atol=2e-5 * max(1.0, np.abs(want).max()))
+
+
+def _sphere_on_plane():
     import mujoco
     from mujoco import mjx
 
     xml = ('<mujoco><option cone="pyramidal"/><worldbody><geom type="plane" size="1 1 1"/><body pos="0 0 0.05">'
            '<freejoint/><geom type="sphere" size="0.1"/></body></worldbody></mujoco>')
     m = mjx.put_model(mujoco.MjModel.from_xml_string(xml))
-    d = mjx.make_data(m)
+    return m, mjx.make_data(m)
+
+
+def test_the_solve_with_the_pallas_kernel_matches_the_xla_solve():
+    from mujoco import mjx
+
+    m, d = _sphere_on_plane()
+    d = jax.jit(mjx.forward)(m, d.replace(qvel=jnp.array([0.3, -0.2, -1.0, 0.5, 0.1, 0.0])))
+    assert d._impl.efc_J.shape[0] > 0
+    want = jax.jit(lambda d: newton.solve(m, d, 4, "xla"))(d)
+    got = jax.jit(lambda d: newton.solve(m, d, 4, "pallas"))(d)
+    assert float(jnp.max(want._impl.efc_force)) > 0.0  # the plane pushes
+    for name in ("qacc", "qfrc_constraint", "_impl.efc_force"):  # float32 rounding, relative to the largest entry
+        w, g = (np.asarray(functools.reduce(getattr, name.split("."), x)) for x in (want, got))
+        np.testing.assert_allclose(g, w, atol=1e-5 * np.abs(w).max())
+    with pytest.raises(ValueError, match="kernel"):
+        newton.solve(m, d, 4, "triton")
+
+
+@pytest.mark.parametrize("kernel", newton.KERNELS)
+def test_every_matrix_product_of_the_solve_is_traced_at_full_precision(kernel):
+    # GPUs default to TF32 for float32 products. In TF32 the residuals J a - aref misplace the rows' switches: on an
+    # H200 a fifth of the env steps failed (session 34). The lowered solve must ask for HIGHEST on every dot (the
+    # Pallas kernel's own product too: on the CPU the interpreter lowers it among the others).
+    m, d = _sphere_on_plane()
     assert d._impl.efc_J.shape[0] > 0  # the sphere-plane pair's pyramid rows
-    text = jax.jit(lambda d: newton.solve(m, d, 2)).lower(d).as_text()
+    text = jax.jit(lambda d: newton.solve(m, d, 2, kernel)).lower(d).as_text()
     dots = [line for line in text.splitlines() if "dot_general" in line]
     assert dots
     low = [line.strip()[:160] for line in dots if "precision = [HIGHEST, HIGHEST]" not in line]

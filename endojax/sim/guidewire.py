@@ -130,6 +130,9 @@ class GuidewireConfig:
         and no early stop (no while loops in the batched step; the MJCF says "Newton", ls_iterations and
         solver_tolerance are unused). On an H200 at 32768 envs 6 steps ran 1.17x MJX's 8 / 8 at its failure rate;
         slower on the CPU (docs/physics.md).
+      newton_kernel: how "NewtonFixed" runs its iterations: "xla" (jax.numpy, the default) or "pallas" (one
+        Pallas kernel per environment that keeps its matrices on chip, ``endojax.sim.newton_pallas``; for GPUs:
+        elsewhere Pallas interprets it, which is slow).
       solver_iterations / ls_iterations: constraint solver iterations and line-search iterations (upper bounds:
         the solver stops early once every environment of a batch has converged to solver_tolerance).
       solver_tolerance: MuJoCo's relative cost-improvement tolerance for that early stop (dimensionless).
@@ -195,6 +198,7 @@ class GuidewireConfig:
     drive_time_constant_s: float = 0.05
     drive_slip_factor: float = 1.5
     solver: str = "Newton"
+    newton_kernel: str = "xla"
     solver_iterations: int = 8
     ls_iterations: int = 8
     solver_tolerance: float = 1e-8
@@ -275,6 +279,8 @@ class GuidewireConfig:
                 "use condim=1 for a frictionless wall")
         if self.solver not in ("Newton", "CG", "NewtonFixed"):
             bad("solver", self.solver, 'use "Newton", "CG" or "NewtonFixed"')
+        if self.newton_kernel not in ("xla", "pallas"):
+            bad("newton_kernel", self.newton_kernel, 'use "xla" or "pallas"')
         if not self.solver_tolerance >= 0:
             bad("solver_tolerance", self.solver_tolerance, "must be >= 0")
         if self.solver_iterations < 1 or self.ls_iterations < 1:

@@ -29,6 +29,8 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
+from endojax.sim import newton_pallas
+
 
 def exact_step(jar, jv, d_efc, eq, g0, c0):
     """The step length alpha >= 0 minimising the cost along a search direction.
@@ -68,20 +70,26 @@ def exact_step(jar, jv, d_efc, eq, g0, c0):
     return jnp.where(jnp.max(left) >= 0.0, jnp.maximum(alpha, 0.0), 0.0)
 
 
-def solve(m: mjx.Model, d: mjx.Data, iterations: int) -> mjx.Data:
+KERNELS = ("xla", "pallas")
+
+
+def solve(m: mjx.Model, d: mjx.Data, iterations: int, kernel: str = "xla") -> mjx.Data:
     """``mjx.solve`` with ``iterations`` Newton steps and exact line searches (module docstring).
 
     Uses ``d._impl.M`` (dense; for the guidewire the implicit update's matrix, see ``physics._implicit_solve``),
     ``d.qfrc_smooth``, ``d.qacc_smooth``, ``d.qacc_warmstart`` and the ``efc_`` rows. One environment; ``vmap`` it.
-    Every product is traced at full float32 precision.
+    Every product is traced at full float32 precision. ``kernel``: "xla" (jax.numpy) or "pallas" (the iterations
+    as one kernel per environment, ``endojax.sim.newton_pallas``; interpreted, hence slow, off a GPU).
     """
+    if kernel not in KERNELS:
+        raise ValueError(f"newton.solve: kernel={kernel!r}, choose from {KERNELS}")
     # In TF32 (JAX's GPU default) the residuals J a - aref misplace the rows' switches and the Hessian loses
     # definiteness: on an H200 a fifth of the env steps went non-finite (session 34).
     with jax.default_matmul_precision("highest"):
-        return _solve(m, d, iterations)
+        return _solve(m, d, iterations, kernel)
 
 
-def _solve(m: mjx.Model, d: mjx.Data, iterations: int) -> mjx.Data:
+def _solve(m: mjx.Model, d: mjx.Data, iterations: int, kernel: str) -> mjx.Data:
     if m.opt.cone != mjx.ConeType.PYRAMIDAL or int(d._impl.nf) != 0:
         raise ValueError(f"endojax.sim.newton solves pyramidal cones without friction-loss rows; this model has "
                          f"cone {m.opt.cone} and {int(d._impl.nf)} friction-loss rows")
@@ -104,9 +112,26 @@ def _solve(m: mjx.Model, d: mjx.Data, iterations: int) -> mjx.Data:
     if not int(m.opt.disableflags) & int(mjx.DisableBit.WARMSTART):
         a = jnp.where(cost(d.qacc_warmstart) < cost(qs), d.qacc_warmstart, qs)
 
+    if kernel == "pallas":
+        a = newton_pallas.iterate(mass, jac, d_efc, aref, int(impl.ne), fs, a, iterations)
+    else:
+        a = iterate(mass, jac, d_efc, aref, int(impl.ne), fs, a, iterations)
+    jar, act = rows(a)
+    force = jnp.where(act, -d_efc * jar, 0.0)
+    return d.tree_replace({"qacc": a, "qfrc_constraint": jac.T @ force, "_impl.efc_force": force})
+
+
+def iterate(mass, jac, d_efc, aref, ne: int, fs, a0, iterations: int):
+    """``iterations`` Newton steps with exact line searches from ``a0``; one environment.
+
+    Args: mass (nv, nv); jac (nefc, nv); d_efc, aref (nefc,); ne: leading equality rows; fs (nv,)
+    ``qfrc_smooth``; a0 (nv,). Returns (nv,) accelerations. ``newton_pallas.iterate`` is the same as one kernel.
+    """
+    eq = jnp.arange(jac.shape[0]) < int(ne)
+
     def body(a, _):
-        jar, act = rows(a)
-        w = jnp.where(act, d_efc, 0.0)
+        jar = jac @ a - aref
+        w = jnp.where(eq | (jar < 0.0), d_efc, 0.0)
         gauss = mass @ a - fs  # the Gauss term's gradient
         grad = gauss + jac.T @ (w * jar)
         # (H is symmetric up to rounding and the factorisation reads one triangle: no symmetrising pass)
@@ -115,7 +140,5 @@ def _solve(m: mjx.Model, d: mjx.Data, iterations: int) -> mjx.Data:
         alpha = exact_step(jar, jac @ s, d_efc, eq, s @ gauss, s @ (mass @ s))
         return a + alpha * s, None
 
-    a, _ = jax.lax.scan(body, a, None, length=int(iterations))
-    jar, act = rows(a)
-    force = jnp.where(act, -d_efc * jar, 0.0)
-    return d.tree_replace({"qacc": a, "qfrc_constraint": jac.T @ force, "_impl.efc_force": force})
+    a, _ = jax.lax.scan(body, a0, None, length=int(iterations))
+    return a

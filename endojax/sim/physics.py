@@ -258,7 +258,8 @@ def _no_eulerdamp(m: mjx.Model) -> mjx.Model:
     return m.tree_replace({"opt.disableflags": m.opt.disableflags | mjx.DisableBit.EULERDAMP})
 
 
-def _implicit_solve(m: mjx.Model, d: mjx.Data, integrator: str, fixed_iterations: int = 0) -> mjx.Data:
+def _implicit_solve(m: mjx.Model, d: mjx.Data, integrator: str, fixed_iterations: int = 0,
+                    newton_kernel: str = "xla") -> mjx.Data:
     """Solve the constraints with the mass matrix of the implicit velocity update, ``M - dt * dF/dv``.
 
     MuJoCo's constraint solver predicts the step with ``M`` alone and treats damping and velocity-actuator gains
@@ -268,7 +269,8 @@ def _implicit_solve(m: mjx.Model, d: mjx.Data, integrator: str, fixed_iterations
     wall. Solving with ``M - dt dF/dv`` (the matrix the integrator uses) makes the solver's predicted
     step the actual step; the integrator is then a plain semi-implicit Euler advance (``_no_eulerdamp``).
 
-    ``fixed_iterations > 0``: ``endojax.sim.newton.solve`` with that many Newton steps instead of ``mjx.solve``.
+    ``fixed_iterations > 0``: ``endojax.sim.newton.solve`` with that many Newton steps instead of ``mjx.solve``, run
+    by ``newton_kernel`` ("xla" or "pallas").
     """
     if integrator == "implicitfast":
         qderiv = mjx.deriv_smooth_vel(m, d)
@@ -280,7 +282,7 @@ def _implicit_solve(m: mjx.Model, d: mjx.Data, integrator: str, fixed_iterations
     d = d.replace(qacc_smooth=qacc_smooth)
     if d._impl.efc_J.size == 0:
         return d.replace(qacc=qacc_smooth)
-    d = newton.solve(m, d, fixed_iterations) if fixed_iterations > 0 else mjx.solve(m, d)
+    d = newton.solve(m, d, fixed_iterations, newton_kernel) if fixed_iterations > 0 else mjx.solve(m, d)
     return mjx.sensor_acc(m, d)
 
 
@@ -478,7 +480,7 @@ def make_physics(config: gw.GuidewireConfig = gw.GuidewireConfig(), sdf_fn: Opti
             d = d.replace(qfrc_smooth=d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator + qfrc_applied)
         # Constraint solve against the implicit integrator's mass matrix (see _implicit_solve), then advance.
         with jax.named_scope("physics/solve"):
-            d = _implicit_solve(m, d, config.integrator, fixed_iterations)
+            d = _implicit_solve(m, d, config.integrator, fixed_iterations, config.newton_kernel)
         with jax.named_scope("physics/integrate"):
             d = mjx.euler(_no_eulerdamp(m), d)
             if hold:  # beyond its force limit the wire slips in the drive: the reference stays near the wire

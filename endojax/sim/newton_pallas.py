@@ -1,0 +1,132 @@
+"""The fixed-work Newton iterations of ``endojax.sim.newton`` as one Pallas kernel per environment.
+
+XLA runs the batched solve as a chain of kernels per Newton step (the Hessian's product, cuSOLVER's batched
+Cholesky, two triangular solves, the line-search table, ...), each reading the environments' ``(nefc, nv)``
+Jacobians and ``(nv, nv)`` matrices from memory again: on an H100 the solve was 61% of the physics step and its
+Cholesky and triangular solves alone 29% (session 31's kernel trace). Here one program per environment keeps its
+matrices on chip for all the iterations: the Hessian as one ``(nv, nefc) @ (nefc, nv)`` product at IEEE float32
+(never TF32), the Cholesky factorisation and forward substitution as ``nv`` rank-1 updates, the back substitution as
+``nv`` row updates, and the exact line search's ``(nefc, nefc)`` table (``newton.exact_step``), all in registers.
+
+The arithmetic is ``newton._iterate``'s (the same Newton steps and the same candidate picked by the line search), so
+the two agree up to float rounding (``tests/test_newton.py``). Triton needs power-of-two blocks: the wrapper pads
+``nv`` with identity rows of ``M`` and ``nefc`` with empty rows (``D = 0``), at least one, which then stands for the
+line search's start (its break is at 0). Off a GPU the kernel runs in Pallas's interpreter (slow; for tests).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+
+
+def _pow2(n: int) -> int:
+    return max(16, 1 << (int(n) - 1).bit_length())
+
+
+def iterate(mass, jac, d_efc, aref, ne: int, fs, a0, iterations: int, num_warps: int = 4):
+    """``iterations`` Newton steps with exact line searches from ``a0``; one environment (``vmap`` it).
+
+    Args:
+      mass: (nv, nv) the solve's mass matrix; jac: (nefc, nv) ``efc_J``; d_efc, aref: (nefc,) ``efc_D``,
+        ``efc_aref``; ne: the number of leading equality rows (always active); fs: (nv,) ``qfrc_smooth``;
+        a0: (nv,) the start (warm start); iterations: Newton steps; num_warps: Triton warps per program.
+
+    Returns:
+      (nv,) the accelerations after the last step.
+    """
+    nv, nefc = mass.shape[0], jac.shape[0]
+    n, r = _pow2(nv), _pow2(nefc + 1)  # at least one empty row: the line search's start candidate
+    dtype = mass.dtype
+    pm = jnp.eye(n, dtype=dtype).at[:nv, :nv].set(mass)
+    pj = jnp.zeros((r, n), dtype).at[:nefc, :nv].set(jac)
+    pad_r = lambda v: jnp.zeros((r,), dtype).at[:nefc].set(v)
+    pad_n = lambda v: jnp.zeros((n,), dtype).at[:nv].set(v)
+    kernel = functools.partial(_kernel, ne=int(ne), iterations=int(iterations))
+    on_gpu = jax.default_backend() == "gpu"
+    call = pl.pallas_call(
+        kernel,
+        out_shape=jax.ShapeDtypeStruct((n,), dtype),
+        interpret=not on_gpu,
+        **({"compiler_params": _triton_params(num_warps)} if on_gpu else {}),
+    )
+    return call(pm, pj, pad_r(d_efc), pad_r(aref), pad_n(fs), pad_n(a0))[:nv]
+
+
+def _triton_params(num_warps: int):
+    from jax.experimental.pallas import triton as plgpu
+
+    return plgpu.CompilerParams(num_warps=int(num_warps), num_stages=1)
+
+
+def _kernel(m_ref, j_ref, d_ref, aref_ref, fs_ref, a0_ref, out_ref, *, ne: int, iterations: int):
+    mass, jac, d_efc, aref, fs = m_ref[...], j_ref[...], d_ref[...], aref_ref[...], fs_ref[...]
+    n, r = mass.shape[0], jac.shape[0]
+    dtype = mass.dtype
+    zero = jnp.zeros((), dtype)
+    lane_n = jax.lax.broadcasted_iota(jnp.int32, (n,), 0)
+    lane_r = jax.lax.broadcasted_iota(jnp.int32, (r,), 0)
+    row_nn = jax.lax.broadcasted_iota(jnp.int32, (n, n), 0)
+    col_nn = jax.lax.broadcasted_iota(jnp.int32, (n, n), 1)
+    own = jax.lax.broadcasted_iota(jnp.int32, (r, r), 0) == jax.lax.broadcasted_iota(jnp.int32, (r, r), 1)
+    eq = lane_r < ne
+
+    def matvec(a, x):  # a @ x by a lane reduction: exact float32 (a Triton dot would need 16 columns)
+        return jnp.sum(a * x[None, :], axis=1)
+
+    def pick(v, onehot):  # v[k] for a one-hot mask
+        return jnp.sum(jnp.where(onehot, v, zero))
+
+    def chol_step(k, carry):  # column k of the Cholesky factor, and forward substitution's step k
+        h, low, b, y = carry
+        col = jnp.sum(jnp.where(col_nn == k, h, zero), axis=1)
+        at_k = lane_n == k
+        root = jnp.sqrt(pick(col, at_k))
+        lk = jnp.where(lane_n >= k, col / root, zero)
+        h = h - lk[:, None] * lk[None, :]
+        low = low + jnp.where(col_nn == k, lk[:, None], zero)
+        yk = pick(b, at_k) / root
+        return h, low, b - lk * yk, y + jnp.where(at_k, yk, zero)
+
+    def back_step(t, carry):  # L^T x = y, from the last row up
+        low, y, x = carry
+        k = n - 1 - t
+        row = jnp.sum(jnp.where(row_nn == k, low, zero), axis=0)
+        at_k = lane_n == k
+        xk = pick(y, at_k) / pick(row, at_k)
+        return low, y - row * xk, x + jnp.where(at_k, xk, zero)
+
+    def newton_step(_, a):
+        jar = matvec(jac, a) - aref
+        act = eq | (jar < 0.0)
+        w = jnp.where(act, d_efc, zero)
+        gauss = matvec(mass, a) - fs
+        grad = gauss + jnp.sum(jac * (w * jar)[:, None], axis=0)
+        hess = mass + jax.lax.dot_general(jac * w[:, None], jac, (((0,), (0,)), ((), ())),
+                                          precision=jax.lax.Precision.HIGHEST, preferred_element_type=dtype)
+        zn = jnp.zeros((n,), dtype)
+        _, low, _, y = jax.lax.fori_loop(0, n, chol_step, (hess, jnp.zeros_like(hess), -grad, zn))
+        _, _, s = jax.lax.fori_loop(0, n, back_step, (low, y, zn))
+        # the exact line search (newton.exact_step), with the empty rows' zero breaks as the start
+        jv = matvec(jac, s)
+        g0, c0 = jnp.sum(s * gauss), jnp.sum(s * matvec(mass, s))
+        still = eq | (jv == 0.0)
+        brk = jnp.where(still, zero, -jar / jnp.where(jv == 0.0, 1.0, jv))
+        brk = jnp.where(brk > 0.0, brk, zero)
+        res = jar[None, :] + brk[:, None] * jv[None, :]  # (candidates, rows)
+        on = eq[None, :] | (res < 0.0) | ((res == 0.0) & (jv[None, :] < 0.0))
+        on = jnp.where(own & ~eq[None, :], (jv < 0.0)[None, :], on)
+        slope = g0 + brk * c0 + jnp.sum(jnp.where(on, (d_efc * jv)[None, :] * res, zero), axis=1)
+        curv = c0 + jnp.sum(jnp.where(on, (d_efc * jv * jv)[None, :], zero), axis=1)
+        left = jnp.where(slope <= 0.0, brk, -1.0)
+        best = jnp.max(left)
+        first = jnp.min(jnp.where(left == best, lane_r, r))  # the first of equal candidates, as argmax
+        at = lane_r == first
+        alpha = pick(brk, at) - pick(slope, at) / jnp.maximum(pick(curv, at), jnp.finfo(dtype).tiny)
+        alpha = jnp.where(best >= 0.0, jnp.maximum(alpha, zero), zero)
+        return a + alpha * s
+
+    out_ref[...] = jax.lax.fori_loop(0, iterations, newton_step, a0_ref[...])
