@@ -281,6 +281,8 @@ def test_fixed_newton_solver_refuses_what_it_does_not_solve():
 
     with pytest.raises(ValueError, match="NewtonFixed"):
         dataclasses.replace(CFG, solver="newton").validate()
+    with pytest.raises(ValueError, match="newton_kernel"):
+        dataclasses.replace(CFG, solver="NewtonFixed", newton_kernel="triton").validate()
     xml = ('<mujoco><option cone="{}"/><worldbody><geom type="plane" size="1 1 1"/><body pos="0 0 0.05">'
            '<geom type="sphere" size="0.1"/><joint name="h" type="hinge" frictionloss="{}"/></body></worldbody>'
            '</mujoco>')

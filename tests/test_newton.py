@@ -71,29 +71,31 @@ def test_exact_step_is_one_newton_step_for_a_fixed_active_set():
 
 
 def _problems(batch, nv, nefc, seed):
-    """Random solve inputs (float32): SPD mass (batch, nv, nv), Jacobians (batch, nefc, nv), D, aref, qfrc, start."""
+    """Random solve inputs (float32): SPD mass (batch, nv, nv), Jacobians (batch, nefc, nv), D, aref, qfrc, warm."""
     rng = np.random.default_rng(seed)
     a = rng.normal(size=(batch, nv, nv))
     mass = a @ a.transpose(0, 2, 1) / nv + np.eye(nv)
     jac = rng.normal(size=(batch, nefc, nv))
     d_efc = 10.0 ** rng.uniform(-1, 1, size=(batch, nefc))
     aref = rng.normal(size=(batch, nefc)) * 3.0
-    fs, a0 = rng.normal(size=(batch, nv)), rng.normal(size=(batch, nv))
-    return [jnp.asarray(x, jnp.float32) for x in (mass, jac, d_efc, aref, fs, a0)]
+    fs, warm = rng.normal(size=(batch, nv)), rng.normal(size=(batch, nv))
+    return [jnp.asarray(x, jnp.float32) for x in (mass, jac, d_efc, aref, fs, warm)]
 
 
 # the 10-segment wire's size (nv 29, nefc 57), a row count one short of a power of two (the kernel's padding then
 # is the single empty row that stands for the line search's start), one at it (padded to twice), a tiny problem
-@pytest.mark.parametrize("nv,nefc,ne", [(29, 57, 1), (20, 63, 0), (16, 64, 3), (3, 5, 2)])
-def test_pallas_kernel_takes_the_same_newton_steps(nv, nefc, ne):
+@pytest.mark.parametrize("nv,nefc,ne,warmstart", [(29, 57, 1, True), (20, 63, 0, False), (16, 64, 3, True),
+                                                  (3, 5, 2, True)])
+def test_pallas_kernel_solves_as_the_xla_solve(nv, nefc, ne, warmstart):
     x = _problems(6, nv, nefc, seed=nefc)
     with jax.default_matmul_precision("highest"):
-        want = jax.jit(jax.vmap(lambda m, j, d, r, f, a: newton.iterate(m, j, d, r, ne, f, a, 5)))(*x)
-        got = jax.jit(jax.vmap(lambda m, j, d, r, f, a: newton_pallas.iterate(m, j, d, r, ne, f, a, 5)))(*x)
-    want, got = np.asarray(want), np.asarray(got)
-    moved = np.abs(want - np.asarray(x[5])).max()
-    assert moved > 0.1  # the iterations did something
-    np.testing.assert_allclose(got, want, atol=2e-5 * max(1.0, np.abs(want).max()))
+        want = jax.jit(jax.vmap(lambda *a: newton.solve_arrays(*a[:4], ne, *a[4:], 5, warmstart)))(*x)
+        got = jax.jit(jax.vmap(lambda *a: newton_pallas.solve(*a[:4], ne, *a[4:], 5, warmstart)))(*x)
+    assert np.abs(np.asarray(want[1] - want[0])).max() > 0.1  # the constraints moved qacc off qacc_smooth
+    assert np.asarray(want[2]).max() > 0.0  # rows push
+    for w, g in zip(want, got):  # qacc_smooth, qacc, efc_force, qfrc_constraint: float32 rounding apart
+        w, g = np.asarray(w), np.asarray(g)
+        np.testing.assert_allclose(g, w, atol=2e-5 * max(1.0, np.abs(w).max()))
 
 
 def _sphere_on_plane():

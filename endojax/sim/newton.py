@@ -77,9 +77,10 @@ def solve(m: mjx.Model, d: mjx.Data, iterations: int, kernel: str = "xla") -> mj
     """``mjx.solve`` with ``iterations`` Newton steps and exact line searches (module docstring).
 
     Uses ``d._impl.M`` (dense; for the guidewire the implicit update's matrix, see ``physics._implicit_solve``),
-    ``d.qfrc_smooth``, ``d.qacc_smooth``, ``d.qacc_warmstart`` and the ``efc_`` rows. One environment; ``vmap`` it.
-    Every product is traced at full float32 precision. ``kernel``: "xla" (jax.numpy) or "pallas" (the iterations
-    as one kernel per environment, ``endojax.sim.newton_pallas``; interpreted, hence slow, off a GPU).
+    ``d.qfrc_smooth``, ``d.qacc_warmstart`` and the ``efc_`` rows, and sets ``qacc_smooth = M^-1 qfrc_smooth``
+    itself (``d._impl.qLD`` is left as it is), ``qacc``, ``qfrc_constraint`` and ``efc_force``. One environment;
+    ``vmap`` it. Every product is traced at full float32 precision. ``kernel``: "xla" (jax.numpy) or "pallas" (the
+    whole solve as one kernel per environment, ``endojax.sim.newton_pallas``; interpreted, hence slow, off a GPU).
     """
     if kernel not in KERNELS:
         raise ValueError(f"newton.solve: kernel={kernel!r}, choose from {KERNELS}")
@@ -94,10 +95,27 @@ def _solve(m: mjx.Model, d: mjx.Data, iterations: int, kernel: str) -> mjx.Data:
         raise ValueError(f"endojax.sim.newton solves pyramidal cones without friction-loss rows; this model has "
                          f"cone {m.opt.cone} and {int(d._impl.nf)} friction-loss rows")
     impl = d._impl
-    jac, d_efc, aref = impl.efc_J, impl.efc_D, impl.efc_aref
-    eq = jnp.arange(jac.shape[0]) < int(impl.ne)
-    mass = impl.M
-    qs, fs = d.qacc_smooth, d.qfrc_smooth
+    jac, d_efc, aref, ne = impl.efc_J, impl.efc_D, impl.efc_aref, int(impl.ne)
+    mass, fs = impl.M, d.qfrc_smooth
+    warmstart = not int(m.opt.disableflags) & int(mjx.DisableBit.WARMSTART)
+    impl_solve = newton_pallas.solve if kernel == "pallas" else solve_arrays
+    qs, a, force, qfrc = impl_solve(mass, jac, d_efc, aref, ne, fs, d.qacc_warmstart, iterations, warmstart)
+    return d.tree_replace({"qacc_smooth": qs, "qacc": a, "qfrc_constraint": qfrc, "_impl.efc_force": force})
+
+
+def solve_arrays(mass, jac, d_efc, aref, ne: int, fs, warm, iterations: int, warmstart: bool = True):
+    """The solve on plain arrays, one environment; ``newton_pallas.solve`` is the same as one kernel.
+
+    Args:
+      mass: (nv, nv); jac: (nefc, nv); d_efc, aref: (nefc,); ne: the leading equality rows; fs: (nv,)
+        ``qfrc_smooth``; warm: (nv,) ``qacc_warmstart``; iterations: Newton steps; warmstart: start from the
+        lower-cost of ``warm`` and ``qacc_smooth`` (MuJoCo's choice), else from ``qacc_smooth``.
+
+    Returns:
+      qacc_smooth (nv,), qacc (nv,), efc_force (nefc,), qfrc_constraint (nv,).
+    """
+    qs = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(mass), fs)  # as mjx.factor_m + cho_solve
+    eq = jnp.arange(jac.shape[0]) < int(ne)
 
     def rows(a):  # (nefc,) residuals J a - aref and the rows that push there
         jar = jac @ a - aref
@@ -108,24 +126,18 @@ def _solve(m: mjx.Model, d: mjx.Data, iterations: int, kernel: str) -> mjx.Data:
         da = a - qs
         return 0.5 * da @ (mass @ da) + 0.5 * jnp.sum(jnp.where(act, d_efc * jar * jar, 0.0))
 
-    a = qs
-    if not int(m.opt.disableflags) & int(mjx.DisableBit.WARMSTART):
-        a = jnp.where(cost(d.qacc_warmstart) < cost(qs), d.qacc_warmstart, qs)
-
-    if kernel == "pallas":
-        a = newton_pallas.iterate(mass, jac, d_efc, aref, int(impl.ne), fs, a, iterations)
-    else:
-        a = iterate(mass, jac, d_efc, aref, int(impl.ne), fs, a, iterations)
+    a = jnp.where(cost(warm) < cost(qs), warm, qs) if warmstart else qs
+    a = iterate(mass, jac, d_efc, aref, ne, fs, a, iterations)
     jar, act = rows(a)
     force = jnp.where(act, -d_efc * jar, 0.0)
-    return d.tree_replace({"qacc": a, "qfrc_constraint": jac.T @ force, "_impl.efc_force": force})
+    return qs, a, force, jac.T @ force
 
 
 def iterate(mass, jac, d_efc, aref, ne: int, fs, a0, iterations: int):
     """``iterations`` Newton steps with exact line searches from ``a0``; one environment.
 
     Args: mass (nv, nv); jac (nefc, nv); d_efc, aref (nefc,); ne: leading equality rows; fs (nv,)
-    ``qfrc_smooth``; a0 (nv,). Returns (nv,) accelerations. ``newton_pallas.iterate`` is the same as one kernel.
+    ``qfrc_smooth``; a0 (nv,). Returns (nv,) accelerations.
     """
     eq = jnp.arange(jac.shape[0]) < int(ne)
 

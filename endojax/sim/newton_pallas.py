@@ -27,33 +27,36 @@ def _pow2(n: int) -> int:
     return max(16, 1 << (int(n) - 1).bit_length())
 
 
-def iterate(mass, jac, d_efc, aref, ne: int, fs, a0, iterations: int, num_warps: int = 4):
-    """``iterations`` Newton steps with exact line searches from ``a0``; one environment (``vmap`` it).
+def solve(mass, jac, d_efc, aref, ne: int, fs, warm, iterations: int, warmstart: bool = True, num_warps: int = 4):
+    """The whole fixed-work solve of one environment (``vmap`` it): ``newton._solve``'s arithmetic in one kernel.
 
     Args:
       mass: (nv, nv) the solve's mass matrix; jac: (nefc, nv) ``efc_J``; d_efc, aref: (nefc,) ``efc_D``,
         ``efc_aref``; ne: the number of leading equality rows (always active); fs: (nv,) ``qfrc_smooth``;
-        a0: (nv,) the start (warm start); iterations: Newton steps; num_warps: Triton warps per program.
+        warm: (nv,) ``qacc_warmstart``; iterations: Newton steps; warmstart: start from the lower-cost of
+        ``warm`` and ``qacc_smooth`` (MuJoCo's choice) instead of ``qacc_smooth``; num_warps: Triton warps per program.
 
     Returns:
-      (nv,) the accelerations after the last step.
+      qacc_smooth (nv,) ``M^-1 qfrc_smooth``, qacc (nv,), efc_force (nefc,), qfrc_constraint (nv,).
     """
     nv, nefc = mass.shape[0], jac.shape[0]
     n, r = _pow2(nv), _pow2(nefc + 1)  # at least one empty row: the line search's start candidate
     dtype = mass.dtype
     pm = jnp.eye(n, dtype=dtype).at[:nv, :nv].set(mass)
     pj = jnp.zeros((r, n), dtype).at[:nefc, :nv].set(jac)
-    pad_r = lambda v: jnp.zeros((r,), dtype).at[:nefc].set(v)
-    pad_n = lambda v: jnp.zeros((n,), dtype).at[:nv].set(v)
-    kernel = functools.partial(_kernel, ne=int(ne), iterations=int(iterations))
+    pad_r = lambda v: jnp.zeros((r,), dtype).at[:nefc].set(v)  # noqa: E731
+    pad_n = lambda v: jnp.zeros((n,), dtype).at[:nv].set(v)  # noqa: E731
+    kernel = functools.partial(_kernel, ne=int(ne), iterations=int(iterations), warmstart=bool(warmstart))
     on_gpu = jax.default_backend() == "gpu"
     call = pl.pallas_call(
         kernel,
-        out_shape=jax.ShapeDtypeStruct((n,), dtype),
+        out_shape=(jax.ShapeDtypeStruct((n,), dtype), jax.ShapeDtypeStruct((n,), dtype),
+                   jax.ShapeDtypeStruct((r,), dtype), jax.ShapeDtypeStruct((n,), dtype)),
         interpret=not on_gpu,
         **({"compiler_params": _triton_params(num_warps)} if on_gpu else {}),
     )
-    return call(pm, pj, pad_r(d_efc), pad_r(aref), pad_n(fs), pad_n(a0))[:nv]
+    qs, qacc, force, qfrc = call(pm, pj, pad_r(d_efc), pad_r(aref), pad_n(fs), pad_n(warm))
+    return qs[:nv], qacc[:nv], force[:nefc], qfrc[:nv]
 
 
 def _triton_params(num_warps: int):
@@ -62,7 +65,8 @@ def _triton_params(num_warps: int):
     return plgpu.CompilerParams(num_warps=int(num_warps), num_stages=1)
 
 
-def _kernel(m_ref, j_ref, d_ref, aref_ref, fs_ref, a0_ref, out_ref, *, ne: int, iterations: int):
+def _kernel(m_ref, j_ref, d_ref, aref_ref, fs_ref, warm_ref, qs_ref, qacc_ref, force_ref, qfrc_ref, *, ne: int,
+            iterations: int, warmstart: bool):
     mass, jac, d_efc, aref, fs = m_ref[...], j_ref[...], d_ref[...], aref_ref[...], fs_ref[...]
     n, r = mass.shape[0], jac.shape[0]
     dtype = mass.dtype
@@ -99,17 +103,34 @@ def _kernel(m_ref, j_ref, d_ref, aref_ref, fs_ref, a0_ref, out_ref, *, ne: int, 
         xk = pick(y, at_k) / pick(row, at_k)
         return low, y - row * xk, x + jnp.where(at_k, xk, zero)
 
-    def newton_step(_, a):
+    def spd_solve(h, b):  # h^-1 b by Cholesky (h symmetric positive definite; one triangle would do)
+        zn = jnp.zeros((n,), dtype)
+        _, low, _, y = jax.lax.fori_loop(0, n, chol_step, (h, jnp.zeros_like(h), b, zn))
+        return jax.lax.fori_loop(0, n, back_step, (low, y, zn))[2]
+
+    def rows(a):  # (r,) residuals J a - aref and the rows that push there
         jar = matvec(jac, a) - aref
-        act = eq | (jar < 0.0)
+        return jar, eq | (jar < 0.0)
+
+    qs = spd_solve(mass, fs)
+    a = qs
+    if warmstart:
+        def cost(a):
+            jar, act = rows(a)
+            da = a - qs
+            return 0.5 * jnp.sum(da * matvec(mass, da)) + 0.5 * jnp.sum(jnp.where(act, d_efc * jar * jar, zero))
+
+        warm = warm_ref[...]
+        a = jnp.where(cost(warm) < cost(qs), warm, qs)
+
+    def newton_step(_, a):
+        jar, act = rows(a)
         w = jnp.where(act, d_efc, zero)
         gauss = matvec(mass, a) - fs
         grad = gauss + jnp.sum(jac * (w * jar)[:, None], axis=0)
         hess = mass + jax.lax.dot_general(jac * w[:, None], jac, (((0,), (0,)), ((), ())),
                                           precision=jax.lax.Precision.HIGHEST, preferred_element_type=dtype)
-        zn = jnp.zeros((n,), dtype)
-        _, low, _, y = jax.lax.fori_loop(0, n, chol_step, (hess, jnp.zeros_like(hess), -grad, zn))
-        _, _, s = jax.lax.fori_loop(0, n, back_step, (low, y, zn))
+        s = spd_solve(hess, -grad)
         # the exact line search (newton.exact_step), with the empty rows' zero breaks as the start
         jv = matvec(jac, s)
         g0, c0 = jnp.sum(s * gauss), jnp.sum(s * matvec(mass, s))
@@ -129,4 +150,10 @@ def _kernel(m_ref, j_ref, d_ref, aref_ref, fs_ref, a0_ref, out_ref, *, ne: int, 
         alpha = jnp.where(best >= 0.0, jnp.maximum(alpha, zero), zero)
         return a + alpha * s
 
-    out_ref[...] = jax.lax.fori_loop(0, iterations, newton_step, a0_ref[...])
+    a = jax.lax.fori_loop(0, iterations, newton_step, a)
+    jar, act = rows(a)
+    force = jnp.where(act, -d_efc * jar, zero)
+    qs_ref[...] = qs
+    qacc_ref[...] = a
+    force_ref[...] = force
+    qfrc_ref[...] = jnp.sum(jac * force[:, None], axis=0)

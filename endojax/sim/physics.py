@@ -277,13 +277,15 @@ def _implicit_solve(m: mjx.Model, d: mjx.Data, integrator: str, fixed_iterations
         mi = d._impl.M - m.opt.timestep * qderiv if qderiv is not None else d._impl.M
     else:  # euler: damping only
         mi = d._impl.M + jnp.diag(m.opt.timestep * m.dof_damping)
-    d = mjx.factor_m(m, d.tree_replace({"_impl.M": mi}))
+    d = d.tree_replace({"_impl.M": mi})
+    if fixed_iterations > 0 and d._impl.efc_J.size > 0:  # (it factorises M itself, in its kernel for "pallas")
+        return mjx.sensor_acc(m, newton.solve(m, d, fixed_iterations, newton_kernel))
+    d = mjx.factor_m(m, d)
     qacc_smooth = jax.scipy.linalg.cho_solve((d._impl.qLD, False), d.qfrc_smooth)
     d = d.replace(qacc_smooth=qacc_smooth)
     if d._impl.efc_J.size == 0:
         return d.replace(qacc=qacc_smooth)
-    d = newton.solve(m, d, fixed_iterations, newton_kernel) if fixed_iterations > 0 else mjx.solve(m, d)
-    return mjx.sensor_acc(m, d)
+    return mjx.sensor_acc(m, mjx.solve(m, d))
 
 
 def _tracking_map(config: gw.GuidewireConfig, arc_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

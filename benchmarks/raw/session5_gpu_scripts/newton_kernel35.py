@@ -1,5 +1,5 @@
 """Session 35: the fixed Newton iterations, XLA against the Pallas kernel, on random problems of the 10-segment
-wire's size (nv 29, nefc 57, one equality row): agreement and time per batched call."""
+wire's size (nv 29, nefc 57, one equality row): agreement and time per batched call (the whole solve: M's factorisation, the warm start, the iterations)."""
 import json, os, sys, time
 import jax, jax.numpy as jnp, numpy as np
 from endojax.sim import newton, newton_pallas
@@ -16,10 +16,10 @@ for B in [int(b) for b in os.environ.get("BATCHES", "8192,32768").split(",")]:
     fs = rng.normal(size=(B, nv)).astype(np.float32)
     a0 = rng.normal(size=(B, nv)).astype(np.float32)
     x = [jnp.asarray(v) for v in (M, J, D, aref, fs, a0)]
-    variants = {"xla": lambda m, j, d, r, f, a: newton.iterate(m, j, d, r, ne, f, a, iters)}
+    variants = {"xla": lambda m, j, d, r, f, a: newton.solve_arrays(m, j, d, r, ne, f, a, iters)[1]}
     for w in (1, 2, 4, 8):
         variants[f"pallas_w{w}"] = (lambda w: lambda m, j, d, r, f, a:
-                                    newton_pallas.iterate(m, j, d, r, ne, f, a, iters, num_warps=w))(w)
+                                    newton_pallas.solve(m, j, d, r, ne, f, a, iters, num_warps=w)[1])(w)
     ref = None
     for name, fn in variants.items():
         try:
