@@ -84,13 +84,16 @@ def _problems(batch, nv, nefc, seed):
 
 # the 10-segment wire's size (nv 29, nefc 57), a row count one short of a power of two (the kernel's padding then
 # is the single empty row that stands for the line search's start), one at it (padded to twice), a tiny problem
-@pytest.mark.parametrize("nv,nefc,ne,warmstart", [(29, 57, 1, True), (20, 63, 0, False), (16, 64, 3, True),
-                                                  (3, 5, 2, True)])
-def test_pallas_kernel_solves_as_the_xla_solve(nv, nefc, ne, warmstart):
+# (and each linear solve, and the line search's table whole or in blocks)
+@pytest.mark.parametrize("nv,nefc,ne,warmstart,linear,chunk", [
+    (29, 57, 1, True, "gauss_jordan", 16), (29, 57, 1, True, "cholesky", 0), (20, 63, 0, False, "gauss_jordan", 8),
+    (16, 64, 3, True, "cholesky", 16), (3, 5, 2, True, "gauss_jordan", 16)])
+def test_pallas_kernel_solves_as_the_xla_solve(nv, nefc, ne, warmstart, linear, chunk):
     x = _problems(6, nv, nefc, seed=nefc)
     with jax.default_matmul_precision("highest"):
         want = jax.jit(jax.vmap(lambda *a: newton.solve_arrays(*a[:4], ne, *a[4:], 5, warmstart)))(*x)
-        got = jax.jit(jax.vmap(lambda *a: newton_pallas.solve(*a[:4], ne, *a[4:], 5, warmstart)))(*x)
+        got = jax.jit(jax.vmap(lambda *a: newton_pallas.solve(*a[:4], ne, *a[4:], 5, warmstart, linear=linear,
+                                                              line_chunk=chunk)))(*x)
     assert np.abs(np.asarray(want[1] - want[0])).max() > 0.1  # the constraints moved qacc off qacc_smooth
     assert np.asarray(want[2]).max() > 0.0  # rows push
     for w, g in zip(want, got):  # qacc_smooth, qacc, efc_force, qfrc_constraint: float32 rounding apart

@@ -1,17 +1,19 @@
-"""The fixed-work Newton iterations of ``endojax.sim.newton`` as one Pallas kernel per environment.
+"""The fixed-work Newton solve of ``endojax.sim.newton`` as one Pallas kernel per environment.
 
 XLA runs the batched solve as a chain of kernels per Newton step (the Hessian's product, cuSOLVER's batched
 Cholesky, two triangular solves, the line-search table, ...), each reading the environments' ``(nefc, nv)``
 Jacobians and ``(nv, nv)`` matrices from memory again: on an H100 the solve was 61% of the physics step and its
 Cholesky and triangular solves alone 29% (session 31's kernel trace). Here one program per environment keeps its
-matrices on chip for all the iterations: the Hessian as one ``(nv, nefc) @ (nefc, nv)`` product at IEEE float32
-(never TF32), the Cholesky factorisation and forward substitution as ``nv`` rank-1 updates, the back substitution as
-``nv`` row updates, and the exact line search's ``(nefc, nefc)`` table (``newton.exact_step``), all in registers.
+matrices on chip for the whole solve: ``M``'s factorisation for ``qacc_smooth``, MuJoCo's warm-start choice, the
+iterations (the Hessian as one ``(nv, nefc) @ (nefc, nv)`` product at IEEE float32, never TF32; each linear solve as
+``nv`` Gauss-Jordan elimination steps, or a Cholesky factorisation and two substitutions; the exact line search's
+``(nefc, nefc)`` table of ``newton.exact_step`` in blocks of candidates), and the forces.
 
-The arithmetic is ``newton._iterate``'s (the same Newton steps and the same candidate picked by the line search), so
-the two agree up to float rounding (``tests/test_newton.py``). Triton needs power-of-two blocks: the wrapper pads
-``nv`` with identity rows of ``M`` and ``nefc`` with empty rows (``D = 0``), at least one, which then stands for the
-line search's start (its break is at 0). Off a GPU the kernel runs in Pallas's interpreter (slow; for tests).
+The arithmetic is ``newton.solve_arrays``'s (the same Newton steps and the same candidate picked by the line
+search), so the two agree up to float rounding (``tests/test_newton.py``). Triton needs power-of-two blocks: the
+wrapper pads ``nv`` with identity rows of ``M`` and ``nefc`` with empty rows (``D = 0``), at least one, which then
+stands for the line search's start (its break is at 0). Off a GPU the kernel runs in Pallas's interpreter (slow;
+for tests).
 """
 
 from __future__ import annotations
@@ -23,11 +25,15 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
 
+LINEAR = ("gauss_jordan", "cholesky")
+
+
 def _pow2(n: int) -> int:
     return max(16, 1 << (int(n) - 1).bit_length())
 
 
-def solve(mass, jac, d_efc, aref, ne: int, fs, warm, iterations: int, warmstart: bool = True, num_warps: int = 4):
+def solve(mass, jac, d_efc, aref, ne: int, fs, warm, iterations: int, warmstart: bool = True, *,
+          num_warps: int = 1, linear: str = "gauss_jordan", line_chunk: int = 16):
     """The whole fixed-work solve of one environment (``vmap`` it): ``newton._solve``'s arithmetic in one kernel.
 
     Args:
@@ -35,6 +41,9 @@ def solve(mass, jac, d_efc, aref, ne: int, fs, warm, iterations: int, warmstart:
         ``efc_aref``; ne: the number of leading equality rows (always active); fs: (nv,) ``qfrc_smooth``;
         warm: (nv,) ``qacc_warmstart``; iterations: Newton steps; warmstart: start from the lower-cost of
         ``warm`` and ``qacc_smooth`` (MuJoCo's choice) instead of ``qacc_smooth``; num_warps: Triton warps per program.
+      linear: the linear solves, "gauss_jordan" (``nv`` elimination steps, each clearing a column above and below
+        the pivot: half the sequential steps of "cholesky", a factorisation then two substitutions); line_chunk: the
+        line search's candidates per block of its table (0: all ``nefc`` at once, an ``(nefc, nefc)`` table).
 
     Returns:
       qacc_smooth (nv,) ``M^-1 qfrc_smooth``, qacc (nv,), efc_force (nefc,), qfrc_constraint (nv,).
@@ -46,7 +55,11 @@ def solve(mass, jac, d_efc, aref, ne: int, fs, warm, iterations: int, warmstart:
     pj = jnp.zeros((r, n), dtype).at[:nefc, :nv].set(jac)
     pad_r = lambda v: jnp.zeros((r,), dtype).at[:nefc].set(v)  # noqa: E731
     pad_n = lambda v: jnp.zeros((n,), dtype).at[:nv].set(v)  # noqa: E731
-    kernel = functools.partial(_kernel, ne=int(ne), iterations=int(iterations), warmstart=bool(warmstart))
+    if linear not in LINEAR:
+        raise ValueError(f"newton_pallas.solve: linear={linear!r}, choose from {LINEAR}")
+    chunk = r if int(line_chunk) <= 0 else min(r, _pow2(line_chunk))
+    kernel = functools.partial(_kernel, ne=int(ne), iterations=int(iterations), warmstart=bool(warmstart),
+                               linear=linear, chunk=chunk)
     on_gpu = jax.default_backend() == "gpu"
     call = pl.pallas_call(
         kernel,
@@ -66,7 +79,7 @@ def _triton_params(num_warps: int):
 
 
 def _kernel(m_ref, j_ref, d_ref, aref_ref, fs_ref, warm_ref, qs_ref, qacc_ref, force_ref, qfrc_ref, *, ne: int,
-            iterations: int, warmstart: bool):
+            iterations: int, warmstart: bool, linear: str, chunk: int):
     mass, jac, d_efc, aref, fs = m_ref[...], j_ref[...], d_ref[...], aref_ref[...], fs_ref[...]
     n, r = mass.shape[0], jac.shape[0]
     dtype = mass.dtype
@@ -75,7 +88,7 @@ def _kernel(m_ref, j_ref, d_ref, aref_ref, fs_ref, warm_ref, qs_ref, qacc_ref, f
     lane_r = jax.lax.broadcasted_iota(jnp.int32, (r,), 0)
     row_nn = jax.lax.broadcasted_iota(jnp.int32, (n, n), 0)
     col_nn = jax.lax.broadcasted_iota(jnp.int32, (n, n), 1)
-    own = jax.lax.broadcasted_iota(jnp.int32, (r, r), 0) == jax.lax.broadcasted_iota(jnp.int32, (r, r), 1)
+    lane_c = jax.lax.broadcasted_iota(jnp.int32, (chunk,), 0)
     eq = lane_r < ne
 
     def matvec(a, x):  # a @ x by a lane reduction: exact float32 (a Triton dot would need 16 columns)
@@ -103,8 +116,19 @@ def _kernel(m_ref, j_ref, d_ref, aref_ref, fs_ref, warm_ref, qs_ref, qacc_ref, f
         xk = pick(y, at_k) / pick(row, at_k)
         return low, y - row * xk, x + jnp.where(at_k, xk, zero)
 
-    def spd_solve(h, b):  # h^-1 b by Cholesky (h symmetric positive definite; one triangle would do)
+    def jordan_step(k, carry):  # eliminate column k from every other row (no pivoting: h is SPD)
+        h, b = carry
+        col = jnp.sum(jnp.where(col_nn == k, h, zero), axis=1)
+        row = jnp.sum(jnp.where(row_nn == k, h, zero), axis=0)
+        at_k = lane_n == k
+        f = jnp.where(at_k, zero, col / pick(col, at_k))  # the multipliers of the other rows
+        return h - f[:, None] * row[None, :], b - f * pick(b, at_k)
+
+    def spd_solve(h, b):  # h^-1 b (h symmetric positive definite)
         zn = jnp.zeros((n,), dtype)
+        if linear == "gauss_jordan":
+            h, b = jax.lax.fori_loop(0, n, jordan_step, (h, b))
+            return b / jnp.sum(jnp.where(row_nn == col_nn, h, zero), axis=1)
         _, low, _, y = jax.lax.fori_loop(0, n, chol_step, (h, jnp.zeros_like(h), b, zn))
         return jax.lax.fori_loop(0, n, back_step, (low, y, zn))[2]
 
@@ -137,16 +161,26 @@ def _kernel(m_ref, j_ref, d_ref, aref_ref, fs_ref, warm_ref, qs_ref, qacc_ref, f
         still = eq | (jv == 0.0)
         brk = jnp.where(still, zero, -jar / jnp.where(jv == 0.0, 1.0, jv))
         brk = jnp.where(brk > 0.0, brk, zero)
-        res = jar[None, :] + brk[:, None] * jv[None, :]  # (candidates, rows)
-        on = eq[None, :] | (res < 0.0) | ((res == 0.0) & (jv[None, :] < 0.0))
-        on = jnp.where(own & ~eq[None, :], (jv < 0.0)[None, :], on)
-        slope = g0 + brk * c0 + jnp.sum(jnp.where(on, (d_efc * jv)[None, :] * res, zero), axis=1)
-        curv = c0 + jnp.sum(jnp.where(on, (d_efc * jv * jv)[None, :], zero), axis=1)
-        left = jnp.where(slope <= 0.0, brk, -1.0)
-        best = jnp.max(left)
-        first = jnp.min(jnp.where(left == best, lane_r, r))  # the first of equal candidates, as argmax
-        at = lane_r == first
-        alpha = pick(brk, at) - pick(slope, at) / jnp.maximum(pick(curv, at), jnp.finfo(dtype).tiny)
+        # The candidates in blocks of `chunk` rows of the (candidates, rows) table; across blocks the later one
+        # wins only with a strictly larger step (argmax's first-of-equals, as within a block).
+        best, a_k, s_k, h_k = -2.0 * jnp.ones((), dtype), zero, zero, zero
+        for base in range(0, r, chunk):
+            sel = lane_c[:, None] + base == lane_r[None, :]  # (chunk, r): candidate i is row base + i's break
+            alphas = jnp.sum(jnp.where(sel, brk[None, :], zero), axis=1)
+            res = jar[None, :] + alphas[:, None] * jv[None, :]
+            on = eq[None, :] | (res < 0.0) | ((res == 0.0) & (jv[None, :] < 0.0))
+            on = jnp.where(sel & ~eq[None, :], (jv < 0.0)[None, :], on)  # a row's own break decides its side
+            slope = g0 + alphas * c0 + jnp.sum(jnp.where(on, (d_efc * jv)[None, :] * res, zero), axis=1)
+            curv = c0 + jnp.sum(jnp.where(on, (d_efc * jv * jv)[None, :], zero), axis=1)
+            left = jnp.where(slope <= 0.0, alphas, -1.0)
+            top = jnp.max(left)
+            at = lane_c == jnp.min(jnp.where(left == top, lane_c, chunk))
+            wins = top > best
+            best = jnp.where(wins, top, best)
+            a_k = jnp.where(wins, pick(alphas, at), a_k)
+            s_k = jnp.where(wins, pick(slope, at), s_k)
+            h_k = jnp.where(wins, pick(curv, at), h_k)
+        alpha = a_k - s_k / jnp.maximum(h_k, jnp.finfo(dtype).tiny)
         alpha = jnp.where(best >= 0.0, jnp.maximum(alpha, zero), zero)
         return a + alpha * s
 
