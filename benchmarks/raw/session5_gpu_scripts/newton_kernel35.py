@@ -17,12 +17,13 @@ for B in [int(b) for b in os.environ.get("BATCHES", "8192,32768").split(",")]:
     a0 = rng.normal(size=(B, nv)).astype(np.float32)
     x = [jnp.asarray(v) for v in (M, J, D, aref, fs, a0)]
     variants = {"xla": lambda m, j, d, r, f, a: newton.solve_arrays(m, j, d, r, ne, f, a, iters)[1]}
+    forms = [(v.split(":")[0], int(v.split(":")[1])) for v in
+             os.environ.get("FORMS", "gauss_jordan:16,gauss_jordan:0,cholesky:16,cholesky:0").split(",")]
     for w in [int(v) for v in os.environ.get("WARPS", "1,4").split(",")]:
-        for lin in ("gauss_jordan", "cholesky"):
-            for chunk in (16, 0):
-                variants[f"pallas_w{w}_{lin}_chunk{chunk}"] = (
-                    lambda w, lin, chunk: lambda m, j, d, r, f, a: newton_pallas.solve(
-                        m, j, d, r, ne, f, a, iters, num_warps=w, linear=lin, line_chunk=chunk)[1])(w, lin, chunk)
+        for lin, chunk in forms:
+            variants[f"pallas_w{w}_{lin}_chunk{chunk}"] = (
+                lambda w, lin, chunk: lambda m, j, d, r, f, a: newton_pallas.solve(
+                    m, j, d, r, ne, f, a, iters, num_warps=w, linear=lin, line_chunk=chunk)[1])(w, lin, chunk)
     ref = None
     for name, fn in variants.items():
         try:
