@@ -130,9 +130,10 @@ class GuidewireConfig:
         and no early stop (no while loops in the batched step; the MJCF says "Newton", ls_iterations and
         solver_tolerance are unused). On an H200 at 32768 envs 6 steps ran 1.17x MJX's 8 / 8 at its failure rate;
         slower on the CPU (docs/physics.md).
-      newton_kernel: how "NewtonFixed" runs its iterations: "xla" (jax.numpy, the default) or "pallas" (one
-        Pallas kernel per environment that keeps its matrices on chip, ``endojax.sim.newton_pallas``; for GPUs:
-        elsewhere Pallas interprets it, which is slow).
+      newton_kernel: how "NewtonFixed" runs its solve: "xla" (jax.numpy, the default) or "pallas" (one Pallas
+        kernel per environment that keeps its matrices on chip, ``endojax.sim.newton_pallas``; for GPUs: elsewhere
+        Pallas interprets it, which is slow). On an H200 at 32768 envs 8 steps in the kernel ran 57.8k env steps/s
+        at 9 failures per 10^6, 6 steps 69.7k at 17 (MJX's 8 / 8: ~42k at 12 on other H200s; docs/physics.md).
       solver_iterations / ls_iterations: constraint solver iterations and line-search iterations (upper bounds:
         the solver stops early once every environment of a batch has converged to solver_tolerance).
       solver_tolerance: MuJoCo's relative cost-improvement tolerance for that early stop (dimensionless).
