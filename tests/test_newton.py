@@ -101,6 +101,19 @@ def test_pallas_kernel_solves_as_the_xla_solve(nv, nefc, ne, warmstart, linear, 
         np.testing.assert_allclose(g, w, atol=2e-5 * max(1.0, np.abs(w).max()))
 
 
+@pytest.mark.parametrize("linear,chunk", [("gauss_jordan", 16), ("cholesky", 0)])
+def test_pallas_kernel_lowers_to_triton_for_a_gpu(linear, chunk):
+    # CI has no GPU: lowering the kernel for CUDA (Pallas's Triton lowering runs on the CPU) catches an operation
+    # Triton cannot take, which the interpreter would run happily. (Compiling it to PTX needs the GPU.)
+    x = _problems(4, 29, 57, seed=0)
+    solve = functools.partial(newton_pallas.solve, ne=1, iterations=3, linear=linear, line_chunk=chunk,
+                              interpret=False)
+    fn = jax.vmap(lambda m, j, d, r, f, w: solve(m, j, d, r, fs=f, warm=w))
+    text = jax.jit(fn).trace(*x).lower(lowering_platforms=("cuda",)).as_text()
+    calls = [line for line in text.splitlines() if "__gpu$xla.gpu.triton" in line]
+    assert len(calls) == 1 and "grid_x = 4" in calls[0]  # one kernel, one program per environment
+
+
 def _sphere_on_plane():
     import mujoco
     from mujoco import mjx

@@ -33,7 +33,7 @@ def _pow2(n: int) -> int:
 
 
 def solve(mass, jac, d_efc, aref, ne: int, fs, warm, iterations: int, warmstart: bool = True, *,
-          num_warps: int = 1, linear: str = "gauss_jordan", line_chunk: int = 16):
+          num_warps: int = 1, linear: str = "gauss_jordan", line_chunk: int = 16, interpret: bool | None = None):
     """The whole fixed-work solve of one environment (``vmap`` it): ``newton._solve``'s arithmetic in one kernel.
 
     Args:
@@ -44,6 +44,7 @@ def solve(mass, jac, d_efc, aref, ne: int, fs, warm, iterations: int, warmstart:
       linear: the linear solves, "gauss_jordan" (``nv`` elimination steps, each clearing a column above and below
         the pivot: half the sequential steps of "cholesky", a factorisation then two substitutions); line_chunk: the
         line search's candidates per block of its table (0: all ``nefc`` at once, an ``(nefc, nefc)`` table).
+      interpret: run Pallas's interpreter instead of the Triton kernel (None: off a GPU only).
 
     Returns:
       qacc_smooth (nv,) ``M^-1 qfrc_smooth``, qacc (nv,), efc_force (nefc,), qfrc_constraint (nv,).
@@ -60,13 +61,14 @@ def solve(mass, jac, d_efc, aref, ne: int, fs, warm, iterations: int, warmstart:
     chunk = r if int(line_chunk) <= 0 else min(r, _pow2(line_chunk))
     kernel = functools.partial(_kernel, ne=int(ne), iterations=int(iterations), warmstart=bool(warmstart),
                                linear=linear, chunk=chunk)
-    on_gpu = jax.default_backend() == "gpu"
+    if interpret is None:
+        interpret = jax.default_backend() != "gpu"
     call = pl.pallas_call(
         kernel,
         out_shape=(jax.ShapeDtypeStruct((n,), dtype), jax.ShapeDtypeStruct((n,), dtype),
                    jax.ShapeDtypeStruct((r,), dtype), jax.ShapeDtypeStruct((n,), dtype)),
-        interpret=not on_gpu,
-        **({"compiler_params": _triton_params(num_warps)} if on_gpu else {}),
+        interpret=bool(interpret),
+        **({} if interpret else {"compiler_params": _triton_params(num_warps)}),
     )
     qs, qacc, force, qfrc = call(pm, pj, pad_r(d_efc), pad_r(aref), pad_n(fs), pad_n(warm))
     return qs[:nv], qacc[:nv], force[:nefc], qfrc[:nv]
