@@ -19,8 +19,9 @@ Here both loops are fixed work, which is what a batch wants:
 
 Pyramidal cones only (every contact row is its own unilateral row, as the guidewire's MJCF has it) and no friction
 loss rows (``nf == 0``); other models are refused (``ValueError``) when the solve is traced. The outputs are those
-of ``mjx.solve`` (``qacc``, ``qfrc_constraint``, ``efc_force``); the warm start is chosen as MuJoCo does (the lower
-cost of ``qacc_warmstart`` and ``qacc_smooth``).
+of ``mjx.solve`` (``qacc``, ``qfrc_constraint``, ``efc_force``) and ``qacc_smooth`` (the solve factorises ``M``
+itself); the warm start is chosen as MuJoCo does (the lower cost of ``qacc_warmstart`` and ``qacc_smooth``).
+``solve(..., kernel="pallas")`` runs the same arithmetic as one GPU kernel per environment (``newton_pallas``).
 """
 
 from __future__ import annotations
