@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import sys
 import time
 from pathlib import Path
 
@@ -141,12 +142,20 @@ def _record(env: NavigationEnv, batch: int) -> dict:
             "ls_iterations": env.wire.ls_iterations}
 
 
+def _progress(msg: str) -> None:
+    # to stderr as each phase ends, so that a run cut off by a time limit still says how far it got
+    print(f"[bench_env {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
 def bench_one(env: NavigationEnv, batch: int, steps: int, repeats: int) -> dict:
     run = make_rollout(env, batch, steps)
     t0 = time.perf_counter()
     compiled = run.lower(jax.random.PRNGKey(0)).compile()
     compile_s = time.perf_counter() - t0
+    _progress(f"batch {batch}: compiled in {compile_s:.1f} s")
+    t0 = time.perf_counter()
     jax.block_until_ready(compiled(jax.random.PRNGKey(1)))  # warm-up
+    _progress(f"batch {batch}: warm-up call of {steps} steps in {time.perf_counter() - t0:.1f} s")
     t0 = time.perf_counter()
     acc = None
     for r in range(repeats):
@@ -164,6 +173,7 @@ def stress(env: NavigationEnv, batch: int, env_steps: int, chunk: int) -> dict:
     t0 = time.perf_counter()
     compiled = run.lower(jax.random.PRNGKey(0)).compile()
     compile_s = time.perf_counter() - t0
+    _progress(f"stress, batch {batch}: compiled in {compile_s:.1f} s")
     n_calls = max(1, -(-env_steps // (batch * chunk)))
     acc = None
     t0 = time.perf_counter()
@@ -343,7 +353,10 @@ def main(argv=None):
         kw = {**segments_to_wire(nseg), **env_overrides}
         if args.timestep:
             kw["timestep_s"] = args.timestep
-        return make_env(tree, **{**kw, "sdf": sdf})
+        t0 = time.perf_counter()
+        env = make_env(tree, **{**kw, "sdf": sdf})
+        _progress(f"{nseg}-segment env (sdf={sdf}) built in {time.perf_counter() - t0:.1f} s")
+        return env
 
     if args.stages:
         rows = []
