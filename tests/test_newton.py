@@ -85,15 +85,16 @@ def _problems(batch, nv, nefc, seed):
 # the 10-segment wire's size (nv 29, nefc 57), a row count one short of a power of two (the kernel's padding then
 # is the single empty row that stands for the line search's start), one at it (padded to twice), a tiny problem
 # (and each linear solve, and the line search's table whole or in blocks)
-@pytest.mark.parametrize("nv,nefc,ne,warmstart,linear,chunk", [
-    (29, 57, 1, True, "gauss_jordan", 16), (29, 57, 1, True, "cholesky", 0), (20, 63, 0, False, "gauss_jordan", 8),
-    (16, 64, 3, True, "cholesky", 16), (3, 5, 2, True, "gauss_jordan", 16)])
-def test_pallas_kernel_solves_as_the_xla_solve(nv, nefc, ne, warmstart, linear, chunk):
+@pytest.mark.parametrize("nv,nefc,ne,warmstart,linear,chunk,reload", [
+    (29, 57, 1, True, "gauss_jordan", 16, False), (29, 57, 1, True, "cholesky", 0, True),
+    (20, 63, 0, False, "gauss_jordan", 8, True), (16, 64, 3, True, "cholesky", 16, False),
+    (3, 5, 2, True, "gauss_jordan", 16, False)])
+def test_pallas_kernel_solves_as_the_xla_solve(nv, nefc, ne, warmstart, linear, chunk, reload):
     x = _problems(6, nv, nefc, seed=nefc)
     with jax.default_matmul_precision("highest"):
         want = jax.jit(jax.vmap(lambda *a: newton.solve_arrays(*a[:4], ne, *a[4:], 5, warmstart)))(*x)
         got = jax.jit(jax.vmap(lambda *a: newton_pallas.solve(*a[:4], ne, *a[4:], 5, warmstart, linear=linear,
-                                                              line_chunk=chunk)))(*x)
+                                                              line_chunk=chunk, reload=reload)))(*x)
     assert np.abs(np.asarray(want[1] - want[0])).max() > 0.1  # the constraints moved qacc off qacc_smooth
     assert np.asarray(want[2]).max() > 0.0  # rows push
     for w, g in zip(want, got):  # qacc_smooth, qacc, efc_force, qfrc_constraint: float32 rounding apart
@@ -101,13 +102,13 @@ def test_pallas_kernel_solves_as_the_xla_solve(nv, nefc, ne, warmstart, linear, 
         np.testing.assert_allclose(g, w, atol=2e-5 * max(1.0, np.abs(w).max()))
 
 
-@pytest.mark.parametrize("linear,chunk", [("gauss_jordan", 16), ("cholesky", 0)])
-def test_pallas_kernel_lowers_to_triton_for_a_gpu(linear, chunk):
+@pytest.mark.parametrize("linear,chunk,reload", [("gauss_jordan", 16, False), ("cholesky", 0, True)])
+def test_pallas_kernel_lowers_to_triton_for_a_gpu(linear, chunk, reload):
     # CI has no GPU: lowering the kernel for CUDA (Pallas's Triton lowering runs on the CPU) catches an operation
     # Triton cannot take, which the interpreter would run happily. (Compiling it to PTX needs the GPU.)
     x = _problems(4, 29, 57, seed=0)
     solve = functools.partial(newton_pallas.solve, ne=1, iterations=3, linear=linear, line_chunk=chunk,
-                              interpret=False)
+                              reload=reload, interpret=False)
     fn = jax.vmap(lambda m, j, d, r, f, w: solve(m, j, d, r, fs=f, warm=w))
     text = jax.jit(fn).trace(*x).lower(lowering_platforms=("cuda",)).as_text()
     calls = [line for line in text.splitlines() if "__gpu$xla.gpu.triton" in line]

@@ -33,7 +33,8 @@ def _pow2(n: int) -> int:
 
 
 def solve(mass, jac, d_efc, aref, ne: int, fs, warm, iterations: int, warmstart: bool = True, *,
-          num_warps: int = 1, linear: str = "gauss_jordan", line_chunk: int = 16, interpret: bool | None = None):
+          num_warps: int = 1, linear: str = "gauss_jordan", line_chunk: int = 16, reload: bool = False,
+          interpret: bool | None = None):
     """The whole fixed-work solve of one environment (``vmap`` it): ``newton._solve``'s arithmetic in one kernel.
 
     Args:
@@ -44,6 +45,8 @@ def solve(mass, jac, d_efc, aref, ne: int, fs, warm, iterations: int, warmstart:
       linear: the linear solves, "gauss_jordan" (``nv`` elimination steps, each clearing a column above and below
         the pivot: half the sequential steps of "cholesky", a factorisation then two substitutions); line_chunk: the
         line search's candidates per block of its table (0: all ``nefc`` at once, an ``(nefc, nefc)`` table).
+      reload: read ``M`` and ``J`` from memory at each use instead of holding them in registers for the whole solve
+        (fewer registers, more programs per SM; the same values).
       interpret: run Pallas's interpreter instead of the Triton kernel (None: off a GPU only).
 
     Returns:
@@ -60,7 +63,7 @@ def solve(mass, jac, d_efc, aref, ne: int, fs, warm, iterations: int, warmstart:
         raise ValueError(f"newton_pallas.solve: linear={linear!r}, choose from {LINEAR}")
     chunk = r if int(line_chunk) <= 0 else min(r, _pow2(line_chunk))
     kernel = functools.partial(_kernel, ne=int(ne), iterations=int(iterations), warmstart=bool(warmstart),
-                               linear=linear, chunk=chunk)
+                               linear=linear, chunk=chunk, reload=bool(reload))
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
     call = pl.pallas_call(
@@ -81,10 +84,13 @@ def _triton_params(num_warps: int):
 
 
 def _kernel(m_ref, j_ref, d_ref, aref_ref, fs_ref, warm_ref, qs_ref, qacc_ref, force_ref, qfrc_ref, *, ne: int,
-            iterations: int, warmstart: bool, linear: str, chunk: int):
-    mass, jac, d_efc, aref, fs = m_ref[...], j_ref[...], d_ref[...], aref_ref[...], fs_ref[...]
-    n, r = mass.shape[0], jac.shape[0]
-    dtype = mass.dtype
+            iterations: int, warmstart: bool, linear: str, chunk: int, reload: bool):
+    d_efc, aref, fs = d_ref[...], aref_ref[...], fs_ref[...]
+    n, r = m_ref.shape[0], j_ref.shape[0]
+    dtype = m_ref.dtype
+    held = None if reload else (m_ref[...], j_ref[...])
+    mass = (lambda: m_ref[...]) if reload else (lambda: held[0])  # noqa: E731 (M, read where it is used)
+    jac = (lambda: j_ref[...]) if reload else (lambda: held[1])  # noqa: E731 (J)
     zero = jnp.zeros((), dtype)
     lane_n = jax.lax.broadcasted_iota(jnp.int32, (n,), 0)
     lane_r = jax.lax.broadcasted_iota(jnp.int32, (r,), 0)
@@ -135,16 +141,16 @@ def _kernel(m_ref, j_ref, d_ref, aref_ref, fs_ref, warm_ref, qs_ref, qacc_ref, f
         return jax.lax.fori_loop(0, n, back_step, (low, y, zn))[2]
 
     def rows(a):  # (r,) residuals J a - aref and the rows that push there
-        jar = matvec(jac, a) - aref
+        jar = matvec(jac(), a) - aref
         return jar, eq | (jar < 0.0)
 
-    qs = spd_solve(mass, fs)
+    qs = spd_solve(mass(), fs)
     a = qs
     if warmstart:
         def cost(a):
             jar, act = rows(a)
             da = a - qs
-            return 0.5 * jnp.sum(da * matvec(mass, da)) + 0.5 * jnp.sum(jnp.where(act, d_efc * jar * jar, zero))
+            return 0.5 * jnp.sum(da * matvec(mass(), da)) + 0.5 * jnp.sum(jnp.where(act, d_efc * jar * jar, zero))
 
         warm = warm_ref[...]
         a = jnp.where(cost(warm) < cost(qs), warm, qs)
@@ -152,14 +158,15 @@ def _kernel(m_ref, j_ref, d_ref, aref_ref, fs_ref, warm_ref, qs_ref, qacc_ref, f
     def newton_step(_, a):
         jar, act = rows(a)
         w = jnp.where(act, d_efc, zero)
-        gauss = matvec(mass, a) - fs
-        grad = gauss + jnp.sum(jac * (w * jar)[:, None], axis=0)
-        hess = mass + jax.lax.dot_general(jac * w[:, None], jac, (((0,), (0,)), ((), ())),
+        gauss = matvec(mass(), a) - fs
+        j = jac()
+        grad = gauss + jnp.sum(j * (w * jar)[:, None], axis=0)
+        hess = mass() + jax.lax.dot_general(j * w[:, None], j, (((0,), (0,)), ((), ())),
                                           precision=jax.lax.Precision.HIGHEST, preferred_element_type=dtype)
         s = spd_solve(hess, -grad)
         # the exact line search (newton.exact_step), with the empty rows' zero breaks as the start
-        jv = matvec(jac, s)
-        g0, c0 = jnp.sum(s * gauss), jnp.sum(s * matvec(mass, s))
+        jv = matvec(jac(), s)
+        g0, c0 = jnp.sum(s * gauss), jnp.sum(s * matvec(mass(), s))
         still = eq | (jv == 0.0)
         brk = jnp.where(still, zero, -jar / jnp.where(jv == 0.0, 1.0, jv))
         brk = jnp.where(brk > 0.0, brk, zero)
@@ -192,4 +199,4 @@ def _kernel(m_ref, j_ref, d_ref, aref_ref, fs_ref, warm_ref, qs_ref, qacc_ref, f
     qs_ref[...] = qs
     qacc_ref[...] = a
     force_ref[...] = force
-    qfrc_ref[...] = jnp.sum(jac * force[:, None], axis=0)
+    qfrc_ref[...] = jnp.sum(jac() * force[:, None], axis=0)
