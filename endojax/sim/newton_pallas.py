@@ -35,7 +35,7 @@ def _pow2(n: int) -> int:
 def solve(mass, jac, d_efc, aref, ne: int, fs, warm, iterations: int, warmstart: bool = True, *,
           num_warps: int = 1, linear: str = "gauss_jordan", line_chunk: int = 16, reload: bool = False,
           interpret: bool | None = None):
-    """The whole fixed-work solve of one environment (``vmap`` it): ``newton._solve``'s arithmetic in one kernel.
+    """The whole fixed-work solve of one environment (``vmap`` it): ``newton.solve_arrays``'s arithmetic in one kernel.
 
     Args:
       mass: (nv, nv) the solve's mass matrix; jac: (nefc, nv) ``efc_J``; d_efc, aref: (nefc,) ``efc_D``,
