@@ -52,6 +52,8 @@ def solve(mass, jac, d_efc, aref, ne: int, fs, warm, iterations: int, warmstart:
     Returns:
       qacc_smooth (nv,) ``M^-1 qfrc_smooth``, qacc (nv,), efc_force (nefc,), qfrc_constraint (nv,).
     """
+    if linear not in LINEAR:
+        raise ValueError(f"newton_pallas.solve: linear={linear!r}, choose from {LINEAR}")
     nv, nefc = mass.shape[0], jac.shape[0]
     n, r = _pow2(nv), _pow2(nefc + 1)  # at least one empty row: the line search's start candidate
     dtype = mass.dtype
@@ -59,8 +61,6 @@ def solve(mass, jac, d_efc, aref, ne: int, fs, warm, iterations: int, warmstart:
     pj = jnp.zeros((r, n), dtype).at[:nefc, :nv].set(jac)
     pad_r = lambda v: jnp.zeros((r,), dtype).at[:nefc].set(v)  # noqa: E731
     pad_n = lambda v: jnp.zeros((n,), dtype).at[:nv].set(v)  # noqa: E731
-    if linear not in LINEAR:
-        raise ValueError(f"newton_pallas.solve: linear={linear!r}, choose from {LINEAR}")
     chunk = r if int(line_chunk) <= 0 else min(r, _pow2(line_chunk))
     kernel = functools.partial(_kernel, ne=int(ne), iterations=int(iterations), warmstart=bool(warmstart),
                                linear=linear, chunk=chunk, reload=bool(reload))
@@ -88,9 +88,14 @@ def _kernel(m_ref, j_ref, d_ref, aref_ref, fs_ref, warm_ref, qs_ref, qacc_ref, f
     d_efc, aref, fs = d_ref[...], aref_ref[...], fs_ref[...]
     n, r = m_ref.shape[0], j_ref.shape[0]
     dtype = m_ref.dtype
-    held = None if reload else (m_ref[...], j_ref[...])
-    mass = (lambda: m_ref[...]) if reload else (lambda: held[0])  # noqa: E731 (M, read where it is used)
-    jac = (lambda: j_ref[...]) if reload else (lambda: held[1])  # noqa: E731 (J)
+    m_held, j_held = (None, None) if reload else (m_ref[...], j_ref[...])
+
+    def mass():  # M: held for the whole solve, or read where it is used
+        return m_ref[...] if reload else m_held
+
+    def jac():  # J, likewise
+        return j_ref[...] if reload else j_held
+
     zero = jnp.zeros((), dtype)
     lane_n = jax.lax.broadcasted_iota(jnp.int32, (n,), 0)
     lane_r = jax.lax.broadcasted_iota(jnp.int32, (r,), 0)
