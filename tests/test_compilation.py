@@ -6,7 +6,7 @@ import sys
 
 from endojax import compilation as C
 
-FLAG = "--xla_cpu_use_fusion_emitters=false"
+FLAG = "--xla_cpu_use_fusion_emitters=false --xla_cpu_experimental_ynn_fusion_type="
 
 
 def test_defaults_are_added_for_a_measured_jaxlib_only():
@@ -21,7 +21,9 @@ def test_defaults_are_added_for_a_measured_jaxlib_only():
 
 def test_the_users_choice_wins():
     for mine in ("--xla_cpu_use_fusion_emitters=true", "--xla_cpu_use_fusion_emitters", "xla_cpu_use_fusion_emitters=1"):
-        assert C.xla_flags_with_defaults(mine, "0.10.2") == mine
+        assert C.xla_flags_with_defaults(mine, "0.10.2") == mine + " --xla_cpu_experimental_ynn_fusion_type="
+    mine = "--xla_cpu_experimental_ynn_fusion_type=LIBRARY_FUSION_TYPE_DOT"
+    assert C.xla_flags_with_defaults(mine, "0.10.2") == mine + " --xla_cpu_use_fusion_emitters=false"
 
 
 def test_import_sets_the_flags_before_jax_starts_and_jax_runs():
