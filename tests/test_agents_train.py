@@ -112,14 +112,23 @@ def test_best_policy_is_kept_across_resumes_and_scored_on_held_out_episodes(toy,
 
     env, config, trainer = toy
     e1 = config.eval_every_chunks * config.env_steps_per_chunk
-    # Three evaluations: the first two can tie (0.28 and 0.28 on a 2-core AMD EPYC, session 34: learning has barely
-    # started at 2 e1), the third is clearly better there (0.44), so the last is the best.
-    a = train(env, config, tmp_path / "a", total_env_steps=3 * e1, progress=False, trainer=trainer)
-    evals = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
-    evals = [r for r in evals if r["kind"] == "eval"]
-    assert len(evals) == 3 and evals[-1]["success_rate"] > max(r["success_rate"] for r in evals[:-1])
-    kept = json.loads((tmp_path / "a" / "best_policy" / "best.json").read_text())
-    assert kept["env_steps"] == 3 * e1 and a.summary["best"]["is_final"]
+    # The scenario needs a run whose last evaluation is its best: training resumes one evaluation at a time until
+    # the last is strictly better than all before (the first two can tie while learning has barely started: 0.28
+    # and 0.28 on a 2-core AMD EPYC, session 34, then 0.44 at the third; with XLA:CPU's other fusion settings of
+    # session 36 0.36 twice). Each run keeps the best so far: the first evaluation of the highest success.
+    a, n = train(env, config, tmp_path / "a", total_env_steps=3 * e1, progress=False, trainer=trainer), 3
+    while True:
+        evals = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+        evals = [r for r in evals if r["kind"] == "eval"]
+        assert len(evals) == n
+        kept = json.loads((tmp_path / "a" / "best_policy" / "best.json").read_text())
+        first_best = next(r for r in evals if r["success_rate"] == max(e["success_rate"] for e in evals))
+        assert kept["env_steps"] == first_best["env_steps"] and a.summary["best"]["is_final"] == (first_best is evals[-1])
+        if first_best is evals[-1] or n == 8:
+            break
+        n += 1
+        a = train(env, config, tmp_path / "a", total_env_steps=n * e1, resume=True, progress=False, trainer=trainer)
+    assert kept["env_steps"] == n * e1 and a.summary["best"]["is_final"], [r["success_rate"] for r in evals]
     assert {k: kept[k] for k in evals[-1]} == evals[-1]
     load_policy(tmp_path / "a" / "best_policy")
     # a fresh run ignores a best policy left in its folder

@@ -6,7 +6,8 @@ import sys
 
 from endojax import compilation as C
 
-FLAG = "--xla_cpu_use_fusion_emitters=false --xla_cpu_experimental_ynn_fusion_type="
+YNN = "--xla_cpu_experimental_ynn_fusion_type=LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"
+FLAG = "--xla_cpu_use_fusion_emitters=false " + YNN
 
 
 def test_defaults_are_added_for_a_measured_jaxlib_only():
@@ -21,7 +22,7 @@ def test_defaults_are_added_for_a_measured_jaxlib_only():
 
 def test_the_users_choice_wins():
     for mine in ("--xla_cpu_use_fusion_emitters=true", "--xla_cpu_use_fusion_emitters", "xla_cpu_use_fusion_emitters=1"):
-        assert C.xla_flags_with_defaults(mine, "0.10.2") == mine + " --xla_cpu_experimental_ynn_fusion_type="
+        assert C.xla_flags_with_defaults(mine, "0.10.2") == mine + " " + YNN
     mine = "--xla_cpu_experimental_ynn_fusion_type=LIBRARY_FUSION_TYPE_DOT"
     assert C.xla_flags_with_defaults(mine, "0.10.2") == mine + " --xla_cpu_use_fusion_emitters=false"
 
