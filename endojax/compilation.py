@@ -12,7 +12,7 @@ elementwise and reduction fusions to YNNPACK, whose per-call cost is large for M
 for single matrix products only (the default of later XLA versions). A 16-environment step (one 7.5 Hz frame of 5 ms
 physics steps) of the test suite's 10-segment arch env took 0.61 s with jaxlib's default and 0.13-0.14 s with this
 (median of 10 after the compile; YNN's elementwise or reduction fusions alone 0.57-0.60 s, no YNN fusions at all
-0.13-0.22 s), and three compile-bound test files (the trainer's, 26 tests) ran in the same 137 s as with the default,
+0.13-0.22 s), and three compile-bound test files (the trainer's and two more, 26 tests) ran in the same 137 s as with the default,
 where no YNN fusions at all took 144 s (2-core AMD EPYC, jaxlib 0.10.2, session 36). A (256, 64) -> 256 -> 256 -> 2
 MLP gradient and the CPU training job (95 against 99 s of training) ran at the same speed either way.
 :func:`endojax.control.nmpc.compiler_options` turns YNN off entirely for the NMPC solve (15-20% of a fast solve).

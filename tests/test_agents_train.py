@@ -114,8 +114,9 @@ def test_best_policy_is_kept_across_resumes_and_scored_on_held_out_episodes(toy,
     e1 = config.eval_every_chunks * config.env_steps_per_chunk
     # The scenario needs a run whose last evaluation is its best: training resumes one evaluation at a time until
     # the last is strictly better than all before (the first two can tie while learning has barely started: 0.28
-    # and 0.28 on a 2-core AMD EPYC, session 34, then 0.44 at the third; with XLA:CPU's other fusion settings of
-    # session 36 0.36 twice). Each run keeps the best so far: the first evaluation of the highest success.
+    # and 0.28 on a 2-core AMD EPYC, session 34, then 0.44 at the third; with session 36's XLA:CPU fusion
+    # default the second and third tied at 0.36). Each run keeps the best so far: the first evaluation of the
+    # highest success.
     a, n = train(env, config, tmp_path / "a", total_env_steps=3 * e1, progress=False, trainer=trainer), 3
     while True:
         evals = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
@@ -123,7 +124,8 @@ def test_best_policy_is_kept_across_resumes_and_scored_on_held_out_episodes(toy,
         assert len(evals) == n
         kept = json.loads((tmp_path / "a" / "best_policy" / "best.json").read_text())
         first_best = next(r for r in evals if r["success_rate"] == max(e["success_rate"] for e in evals))
-        assert kept["env_steps"] == first_best["env_steps"] and a.summary["best"]["is_final"] == (first_best is evals[-1])
+        assert kept["env_steps"] == first_best["env_steps"]
+        assert a.summary["best"]["is_final"] == (first_best is evals[-1])
         if first_best is evals[-1] or n == 8:
             break
         n += 1
