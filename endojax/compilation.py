@@ -8,14 +8,15 @@ compiled in 24.0 s instead of 29.3 s at the same speed; one fast NMPC solve took
 1.93 ms (median, `experiments/bench_nmpc.py`).
 
 ``--xla_cpu_experimental_ynn_fusion_type=LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT``: jaxlib 0.10's XLA:CPU also hands
-elementwise and reduction fusions to YNNPACK, whose per-call cost is large for MJX's small arrays; this keeps YNNPACK
-for single matrix products only (the default of later XLA versions). A 16-environment step (one 7.5 Hz frame of 5 ms
-physics steps) of the test suite's 10-segment arch env took 0.61 s with jaxlib's default and 0.13-0.14 s with this
-(median of 10 after the compile; YNN's elementwise or reduction fusions alone 0.57-0.60 s, no YNN fusions at all
-0.13-0.22 s), and three compile-bound test files (the trainer's and two more, 26 tests) ran in the same 137 s as with the default,
-where no YNN fusions at all took 144 s (2-core AMD EPYC, jaxlib 0.10.2, session 36). A (256, 64) -> 256 -> 256 -> 2
-MLP gradient and the CPU training job (95 against 99 s of training) ran at the same speed either way.
-:func:`endojax.control.nmpc.compiler_options` turns YNN off entirely for the NMPC solve (15-20% of a fast solve).
+elementwise and reduction fusions to YNNPACK, whose per-call cost is large for MJX's small arrays; this keeps
+YNNPACK for single matrix products only (what newer XLA sources default to). A 16-environment step (one 7.5 Hz
+frame of 5 ms physics steps) of the test suite's 10-segment arch env took 0.61 s with jaxlib's default and
+0.13-0.14 s with this (median of 10 after the compile; YNN's elementwise or reduction fusions alone 0.57-0.60 s, no
+YNN fusions at all 0.13-0.22 s), and three compile-bound test files (the trainer's and two more, 26 tests) ran in
+the same 137 s as with the default, where no YNN fusions at all took 144 s (2-core AMD EPYC, jaxlib 0.10.2, session
+36, `benchmarks/raw/cpu_session36_2026-12-25/`). A (256, 64) -> 256 -> 256 -> 2 MLP gradient and the CPU training
+job (95 against 99 s of training) ran at the same speed either way. :func:`endojax.control.nmpc.compiler_options`
+turns YNN off entirely for the NMPC solve (15-20% of a fast solve).
 
 ``JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS=True`` (JAX's announced future handling of closed-over constants,
 opt-in in jax 0.10-0.11): arrays a traced function closes over (the anatomy's SDF grid, MJX's model
